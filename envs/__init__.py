@@ -1,0 +1,96 @@
+"""MJX environments of rme_jax and their registry.
+
+>>> import envs
+>>> env = envs.make("walker-walk")                       # default config
+>>> env = envs.make("walker-run", episode_length=500)    # overrides of the config dataclass
+>>> envs.names()
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+from rme_jax.sensors import UnknownNameError
+
+
+def _walker(task: str):
+    def build(**overrides):
+        from envs.walker import Walker, WalkerConfig
+
+        return Walker(_override(WalkerConfig(task=task), overrides))
+
+    def config():
+        from envs.walker import WalkerConfig
+
+        return WalkerConfig(task=task)
+
+    return build, config
+
+
+def _cassie():
+    def build(**overrides):
+        from envs.cassie import Cassie, CassieConfig
+
+        return Cassie(_override(CassieConfig(), overrides))
+
+    def config():
+        from envs.cassie import CassieConfig
+
+        return CassieConfig()
+
+    return build, config
+
+
+_REGISTRY: dict[str, tuple[Callable[..., Any], Callable[[], Any]]] = {
+    "walker-walk": _walker("walk"),
+    "walker-run": _walker("run"),
+    "walker-walk-backwards": _walker("walk-backwards"),
+    "walker-run-backwards": _walker("run-backwards"),
+    "cassie": _cassie(),
+}
+
+
+def names() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+def _entry(name: str):
+    if name not in _REGISTRY:
+        raise UnknownNameError("environment", name, names())
+    return _REGISTRY[name]
+
+
+def default_config(name: str):
+    """The config dataclass ``make(name)`` uses when given no overrides."""
+    return _entry(name)[1]()
+
+
+def make(name: str, config=None, **overrides):
+    """Build a registered environment. ``config`` replaces the default; ``overrides`` edit it."""
+    build, _ = _entry(name)
+    base = _fields(config) if config is not None else {}
+    return build(**{**base, **overrides})
+
+
+def layout(name: str):
+    """The sensor layout of a registered environment, without building its model."""
+    _entry(name)
+    if name.startswith("walker-"):
+        from envs.walker import LAYOUT
+    else:
+        from envs.cassie import LAYOUT
+    return LAYOUT
+
+
+def _fields(config) -> dict[str, Any]:
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+
+
+def _override(config, overrides: dict[str, Any]):
+    valid = {f.name for f in dataclasses.fields(config)}
+    unknown = set(overrides) - valid
+    if unknown:
+        raise ValueError(f"unknown config fields {sorted(unknown)} for {type(config).__name__}; "
+                         f"valid: {', '.join(sorted(valid))}")
+    return dataclasses.replace(config, **overrides)

@@ -1,0 +1,227 @@
+"""Observation encoders: the Robust Multimodal Encoder (RME) and the paper's baselines.
+
+Every encoder has the same call: ``encoder.apply(params, obs, mask, images=..., train=...)`` with
+
+* ``obs``   [..., obs_size] flat proprioception (already normalised, if the trainer normalises),
+* ``mask``  [..., K] per droppable sensor, 1 = present, 0 = failed (see :mod:`rme_jax.sensors`),
+* ``images`` optional dict name -> [..., H, W, C] and ``image_mask`` [..., n_images],
+* ``train`` enables network dropout (the ``mlp-netdrop`` baseline; needs a 'dropout' rng),
+
+and returns features [..., out_dim]. Every encoder zeroes failed entries itself, so a failed
+sensor's raw values can never reach the features, whatever the caller passes.
+
+Kinds (``EncoderConfig.kind``):
+
+``rme``         The paper's encoder. Proprioception goes through one MLP fed
+                ``[o, mask_1..mask_K]`` to a d-dim token; each image through its own TD-MPC2 conv
+                stack to a token; tokens plus learned modality-type embeddings and a learned
+                [CLS] token pass a transformer without positional encoding; failed image tokens
+                are removed through the attention mask. Output: the CLS vector.
+``rme-tokens``  Ablation (paper Sec. 8.7): one token per low-dimensional sensor, failed sensors
+                left out through the attention mask.
+``mlp``         Zero imputation: an MLP on the masked observation, no mask input.
+``mlp-sd``      Sensor Dropout: an MLP on ``[o, mask]`` (no transformer).
+``mlp-netdrop`` MLP with network dropout (rate ``netdrop_rate``) during training only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Mapping, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from rme_jax.sensors import SensorLayout
+
+ENCODER_KINDS = ("rme", "rme-tokens", "mlp", "mlp-sd", "mlp-netdrop")
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """Encoder hyper-parameters; defaults are the paper's RME (Sec. 8.4)."""
+
+    kind: str = "rme"
+    hidden: tuple[int, ...] = (256,)  # hidden layers of token / baseline MLPs
+    d_model: int = 512  # token and CLS width
+    num_blocks: int = 2
+    num_heads: int = 16
+    ff_dim: int = 256
+    netdrop_rate: float = 0.2
+    out_dim: int | None = None  # width of the MLP baselines' output; None -> d_model
+
+    def __post_init__(self):
+        if self.kind not in ENCODER_KINDS:
+            raise ValueError(f"unknown encoder {self.kind!r}; valid: {', '.join(ENCODER_KINDS)}")
+        if self.d_model % self.num_heads:
+            raise ValueError(f"d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
+
+    @property
+    def features(self) -> int:
+        return self.d_model if self.kind.startswith("rme") or self.out_dim is None else self.out_dim
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageSpec:
+    """An image modality: name and [H, W, C] shape."""
+
+    name: str
+    shape: tuple[int, int, int]
+
+
+class MLP(nn.Module):
+    """Dense -> LayerNorm -> Mish hidden layers, then a linear (or normed) output layer."""
+
+    hidden: Sequence[int]
+    out: int
+    dropout: float = 0.0
+    norm_output: bool = False
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        for h in self.hidden:
+            x = nn.Dense(h)(x)
+            if self.dropout > 0:
+                x = nn.Dropout(self.dropout, deterministic=not train)(x)
+            x = mish(nn.LayerNorm()(x))
+        x = nn.Dense(self.out)(x)
+        return nn.LayerNorm()(x) if self.norm_output else x
+
+
+class ConvStack(nn.Module):
+    """TD-MPC2's image encoder (4 conv layers, ReLU), flattened, projected to ``out``."""
+
+    out: int
+
+    @nn.compact
+    def __call__(self, img):
+        x = img.astype(jnp.float32) / 255.0 - 0.5 if img.dtype == jnp.uint8 else img
+        for feat, k, s in ((32, 7, 2), (32, 5, 2), (32, 3, 2), (32, 3, 1)):
+            x = nn.relu(nn.Conv(feat, (k, k), (s, s), padding="VALID")(x))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        return nn.LayerNorm()(nn.Dense(self.out)(x))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-LayerNorm encoder block. With ``cls_only`` only token 0 is updated (and returned)."""
+
+    num_heads: int
+    ff_dim: int
+    cls_only: bool = False
+
+    @nn.compact
+    def __call__(self, tokens, valid):
+        # tokens [B, N, d]; valid [B, N] bool: which tokens may be attended to.
+        d = tokens.shape[-1]
+        x = nn.LayerNorm()(tokens)
+        q = x[:, :1] if self.cls_only else x
+        attn_mask = valid[:, None, None, :]  # [B, heads=1, q, kv]
+        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, qkv_features=d)(
+            q, x, mask=attn_mask)
+        y = (tokens[:, :1] if self.cls_only else tokens) + h
+        f = nn.Dense(d)(nn.gelu(nn.Dense(self.ff_dim)(nn.LayerNorm()(y))))
+        return y + f
+
+
+class TokenTransformer(nn.Module):
+    """Set transformer over [CLS] + tokens (no positional encoding); returns the CLS output."""
+
+    num_blocks: int
+    num_heads: int
+    ff_dim: int
+
+    @nn.compact
+    def __call__(self, tokens, valid):
+        # tokens [B, N, d] (type embeddings already added); valid [B, N] bool.
+        d = tokens.shape[-1]
+        cls = self.param("cls", nn.initializers.normal(0.02), (d,))
+        x = jnp.concatenate([jnp.broadcast_to(cls, tokens[:, :1].shape), tokens], axis=1)
+        valid = jnp.concatenate([jnp.ones_like(valid[:, :1]), valid], axis=1)
+        for i in range(self.num_blocks):
+            last = i == self.num_blocks - 1
+            x = TransformerBlock(self.num_heads, self.ff_dim, cls_only=last)(x, valid)
+        return nn.LayerNorm()(x[:, 0])
+
+
+class RME(nn.Module):
+    layout: SensorLayout
+    cfg: EncoderConfig
+    image_specs: tuple[ImageSpec, ...] = ()
+
+    @nn.compact
+    def __call__(self, obs, mask, images: Mapping[str, jax.Array] | None = None,
+                 image_mask=None, train: bool = False):
+        lead = obs.shape[:-1]
+        obs, mask = _flatten(obs, lead), _flatten(mask, lead)
+        masked = obs * self.layout.expand(mask)
+        d = self.cfg.d_model
+        if self.cfg.kind == "rme":
+            tokens = [MLP(self.cfg.hidden, d, norm_output=True, name="proprio")(
+                jnp.concatenate([masked, mask], -1))]
+            valid = [jnp.ones(mask.shape[:1] + (1,), bool)]
+        else:  # one token per sensor; always-present sensors share one token
+            tokens, valid = [], []
+            for k, s in enumerate(self.layout.droppable):
+                tokens.append(MLP(self.cfg.hidden, d, norm_output=True, name=f"sensor_{s.name}")(
+                    masked[:, list(s.indices)]))
+                valid.append(mask[:, k:k + 1] > 0.5)
+            fixed = [i for s in self.layout.sensors if not s.droppable for i in s.indices]
+            if fixed:
+                tokens.append(MLP(self.cfg.hidden, d, norm_output=True, name="always_present")(
+                    obs[:, fixed]))
+                valid.append(jnp.ones(mask.shape[:1] + (1,), bool))
+        if self.image_specs:
+            if images is None:
+                raise ValueError(f"encoder expects images {[s.name for s in self.image_specs]}")
+            image_mask = (jnp.ones(mask.shape[:1] + (len(self.image_specs),))
+                          if image_mask is None else _flatten(image_mask, lead))
+            for j, spec in enumerate(self.image_specs):
+                img = images[spec.name].reshape((-1,) + spec.shape)
+                tokens.append(ConvStack(d, name=f"image_{spec.name}")(img))
+                valid.append(image_mask[:, j:j + 1] > 0.5)
+        tokens = jnp.stack(tokens, axis=1)  # [B, N, d]
+        type_emb = self.param("type_embedding", nn.initializers.normal(0.02), tokens.shape[1:])
+        out = TokenTransformer(self.cfg.num_blocks, self.cfg.num_heads, self.cfg.ff_dim)(
+            tokens + type_emb, jnp.concatenate(valid, axis=1))
+        return out.reshape(lead + (d,))
+
+
+class MaskedMLP(nn.Module):
+    """Baselines: zero imputation (``mlp``), Sensor Dropout (``mlp-sd``), network dropout."""
+
+    layout: SensorLayout
+    cfg: EncoderConfig
+
+    @nn.compact
+    def __call__(self, obs, mask, images=None, image_mask=None, train: bool = False):
+        if images:
+            raise ValueError(f"encoder {self.cfg.kind!r} takes no images; use 'rme'")
+        x = obs * self.layout.expand(mask)
+        if self.cfg.kind == "mlp-sd":
+            x = jnp.concatenate([x, mask], -1)
+        rate = self.cfg.netdrop_rate if self.cfg.kind == "mlp-netdrop" else 0.0
+        return MLP(self.cfg.hidden, self.cfg.features, dropout=rate, norm_output=True)(x, train)
+
+
+def make_encoder(layout: SensorLayout, cfg: EncoderConfig,
+                 image_specs: Sequence[ImageSpec] = ()) -> nn.Module:
+    """The encoder module for ``cfg.kind`` (see the module docstring)."""
+    if cfg.kind.startswith("rme"):
+        return RME(layout, cfg, tuple(image_specs))
+    if image_specs:
+        raise ValueError(f"encoder {cfg.kind!r} takes no images; use 'rme'")
+    return MaskedMLP(layout, cfg)
+
+
+def mish(x):
+    """Mish activation, x * tanh(softplus(x))."""
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+def param_count(params) -> int:
+    return int(sum(x.size for x in jax.tree.leaves(params)))
+
+
+def _flatten(x, lead):
+    return x.reshape((-1,) + x.shape[len(lead):])
