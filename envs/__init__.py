@@ -42,12 +42,27 @@ def _cassie():
     return build, config
 
 
+def _probe():
+    def build(**overrides):
+        from envs.probe import ProbeConfig, ProbeReach
+
+        return ProbeReach(_override(ProbeConfig(), overrides))
+
+    def config():
+        from envs.probe import ProbeConfig
+
+        return ProbeConfig()
+
+    return build, config
+
+
 _REGISTRY: dict[str, tuple[Callable[..., Any], Callable[[], Any]]] = {
     "walker-walk": _walker("walk"),
     "walker-run": _walker("run"),
     "walker-walk-backwards": _walker("walk-backwards"),
     "walker-run-backwards": _walker("run-backwards"),
     "cassie": _cassie(),
+    "probe-reach": _probe(),  # pure-JAX task for fast learning tests
 }
 
 
@@ -78,6 +93,8 @@ def layout(name: str):
     _entry(name)
     if name.startswith("walker-"):
         from envs.walker import LAYOUT
+    elif name == "probe-reach":
+        from envs.probe import LAYOUT
     else:
         from envs.cassie import LAYOUT
     return LAYOUT

@@ -33,6 +33,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from rme_jax.config import field
 from rme_jax.sensors import SensorLayout
 
 ENCODER_KINDS = ("rme", "rme-tokens", "mlp", "mlp-sd", "mlp-netdrop")
@@ -42,14 +43,14 @@ ENCODER_KINDS = ("rme", "rme-tokens", "mlp", "mlp-sd", "mlp-netdrop")
 class EncoderConfig:
     """Encoder hyper-parameters; defaults are the paper's RME (Sec. 8.4)."""
 
-    kind: str = "rme"
-    hidden: tuple[int, ...] = (256,)  # hidden layers of token / baseline MLPs
-    d_model: int = 512  # token and CLS width
-    num_blocks: int = 2
-    num_heads: int = 16
-    ff_dim: int = 256
-    netdrop_rate: float = 0.2
-    out_dim: int | None = None  # width of the MLP baselines' output; None -> d_model
+    kind: str = field("rme", "encoder: " + " | ".join(ENCODER_KINDS))
+    hidden: tuple[int, ...] = field((256,), "hidden widths of the token / baseline MLPs")
+    d_model: int = field(512, "token, [CLS] and output width")
+    num_blocks: int = field(2, "transformer blocks")
+    num_heads: int = field(16, "attention heads (the paper uses 4 and 16)")
+    ff_dim: int = field(256, "transformer feed-forward width")
+    netdrop_rate: float = field(0.2, "dropout rate of the mlp-netdrop baseline (training only)")
+    out_dim: int | None = field(None, "output width of the MLP baselines (None: d_model)")
 
     def __post_init__(self):
         if self.kind not in ENCODER_KINDS:

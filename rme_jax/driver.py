@@ -1,0 +1,232 @@
+"""The training driver shared by every algorithm: build, resume, loop over compiled chunks.
+
+Python only loops over chunks of ``cfg.chunk_iterations`` iterations (each one compiled
+``lax.scan``); between chunks it logs, evaluates, and checkpoints. Seeds are a leading batch
+axis of the whole training state (``jax.vmap`` of ``init`` and ``run_chunk``), so
+``--num-seeds 4`` trains four seeds in one program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import importlib
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs as envs_lib
+from rme_jax import config as config_lib
+from rme_jax.checkpoint import CheckpointError, Checkpointer
+from rme_jax.evaluation import make_evaluator
+from rme_jax.runlog import MetricsLog, read_json, write_json_atomic
+from rme_jax.sensors import UnknownNameError
+
+ALGOS = {"ppo": "rme_jax.ppo", "tdmpc2": "rme_jax.tdmpc2"}
+# Fields that may change when a run is resumed (they do not change the network or the data).
+RESUMABLE_CHANGES = ("total_env_steps", "eval_every", "eval_envs", "checkpoint_every")
+
+
+def algo_module(name: str):
+    if name not in ALGOS:
+        raise UnknownNameError("algorithm", name, tuple(ALGOS))
+    return importlib.import_module(ALGOS[name])
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """Everything that defines a run; stored as the run directory's config.json."""
+
+    env: str
+    algo: str
+    algo_config: Any  # the algorithm's Config dataclass
+    env_overrides: dict = dataclasses.field(default_factory=dict)
+    seed: int = 0
+    num_seeds: int = 1
+    checkpoint_every: int = 1  # chunks
+
+    def to_json(self) -> dict[str, Any]:
+        return {"env": self.env, "algo": self.algo, "seed": self.seed,
+                "num_seeds": self.num_seeds, "checkpoint_every": self.checkpoint_every,
+                "env_overrides": self.env_overrides,
+                "algo_config": config_lib.to_dict(self.algo_config)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "RunSpec":
+        mod = algo_module(data["algo"])
+        return cls(env=data["env"], algo=data["algo"],
+                   algo_config=config_lib.from_dict(mod.Config, data["algo_config"]),
+                   env_overrides=dict(data.get("env_overrides", {})), seed=int(data["seed"]),
+                   num_seeds=int(data["num_seeds"]),
+                   checkpoint_every=int(data.get("checkpoint_every", 1)))
+
+
+def load_spec(run_dir: str) -> RunSpec:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{run_dir!r} is not a run directory (no config.json)")
+    return RunSpec.from_json(read_json(path))
+
+
+def build(spec: RunSpec):
+    """-> (env, trainer) for a spec; env overrides are applied through the registry."""
+    env = envs_lib.make(spec.env, **_env_overrides(spec.env, spec.env_overrides))
+    trainer = algo_module(spec.algo).make_train(spec.algo_config, env)
+    return env, trainer
+
+
+def _env_overrides(name: str, overrides: dict) -> dict:
+    """JSON-decoded overrides back into the config's field types (nested dataclasses)."""
+    default = envs_lib.default_config(name)
+    out = {}
+    for key, value in overrides.items():
+        current = getattr(default, key, None)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            value = config_lib.from_dict(type(current), value)
+        out[key] = value
+    return out
+
+
+def checkpoint_meta(spec: RunSpec) -> dict[str, Any]:
+    return {"env": spec.env, "algo": spec.algo, "num_seeds": spec.num_seeds,
+            "network": _network_fields(spec)}
+
+
+def _network_fields(spec: RunSpec) -> dict[str, Any]:
+    skip = set(RESUMABLE_CHANGES) | {"chunk_iterations"}
+    return {k: v for k, v in config_lib.flatten(spec.algo_config).items() if k not in skip}
+
+
+class TrainingDiverged(RuntimeError):
+    pass
+
+
+def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | None = None,
+        max_chunks: int | None = None, progress: bool = True, log=print) -> Any:
+    """Train (or resume) the run in ``run_dir``; returns the final stacked training state.
+
+    ``max_chunks`` stops after that many chunks (the run stays resumable), as an interruption
+    would. Ctrl-C saves the last completed chunk before exiting.
+    """
+    cfg = spec.algo_config
+    env, trainer = build(spec)
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    metrics_log = MetricsLog(run_dir)
+    meta_base = checkpoint_meta(spec)
+    keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
+    init = jax.jit(jax.vmap(trainer.init))
+
+    if resume:
+        like = jax.eval_shape(init, keys)
+        state, meta = ckpt.restore(like, resume_step,
+                                   expect={k: meta_base[k] for k in ("env", "algo", "num_seeds")})
+        elapsed = float(meta.get("elapsed_s", 0.0))
+        iteration = int(meta["iteration"])
+        metrics_log.truncate_after(iteration)
+        log(f"resumed {run_dir} at iteration {iteration} ({iteration * trainer.env_steps_per_iteration:,} env steps)")
+    write_json_atomic(os.path.join(run_dir, "config.json"), spec.to_json())
+    if not resume:
+        t0 = time.time()
+        state = jax.block_until_ready(init(keys))
+        elapsed, iteration = time.time() - t0, 0
+
+    evaluate = _make_eval(env, trainer)
+    chunk_fns: dict[int, Any] = {}
+    total = trainer.num_iterations
+    steps_per_it = trainer.env_steps_per_iteration
+    bar = _progress(total * steps_per_it, iteration * steps_per_it, progress)
+    chunks_done = 0
+    try:
+        while iteration < total and (max_chunks is None or chunks_done < max_chunks):
+            n = min(cfg.chunk_iterations, total - iteration)
+            if n not in chunk_fns:
+                chunk_fns[n] = jax.jit(jax.vmap(functools.partial(trainer.run_chunk, num_iterations=n)),
+                                       donate_argnums=0)
+            t0 = time.time()
+            new_state, metrics = chunk_fns[n](state)
+            metrics = jax.device_get(metrics)
+            elapsed += time.time() - t0
+            if not all(np.isfinite(v).all() for k, v in metrics.items() if k.startswith("loss/")):
+                raise TrainingDiverged(
+                    f"non-finite losses in iterations {iteration}..{iteration + n}; the last good "
+                    f"checkpoint is kept in {ckpt.directory} (step {ckpt.latest_step()})")
+            state = new_state
+            rows = _rows(metrics, iteration, steps_per_it, elapsed)
+            iteration += n
+            chunks_done += 1
+            last = iteration >= total
+            if last or (cfg.eval_every and chunks_done % cfg.eval_every == 0):
+                t_eval = time.time()
+                rows[-1].update(_run_eval(evaluate, trainer, state, spec, iteration))
+                rows[-1]["eval/seconds"] = time.time() - t_eval
+            metrics_log.append(rows)
+            if last or chunks_done % spec.checkpoint_every == 0:
+                ckpt.save(iteration, state, dict(meta_base, iteration=iteration, elapsed_s=elapsed))
+            metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
+            _update_bar(bar, n * steps_per_it, rows[-1], metrics_log.rows)
+    except KeyboardInterrupt:
+        saved = ckpt.latest_step()
+        if saved != iteration:
+            try:  # the state of the chunk in flight was donated; the last completed one is kept
+                ckpt.save(iteration, state, dict(meta_base, iteration=iteration, elapsed_s=elapsed))
+                saved = iteration
+            except RuntimeError:
+                pass
+        log(f"\ninterrupted; the latest checkpoint is iteration {saved}; continue with "
+            f"python train.py --resume {run_dir}")
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        metrics_log.close()
+    return state
+
+
+def _make_eval(env, trainer):
+    cfg = trainer.cfg
+    evaluate = make_evaluator(env, trainer.agent, cfg.eval_envs)
+    return jax.jit(jax.vmap(evaluate, in_axes=(0, None, 0)))
+
+
+def _run_eval(evaluate, trainer, state, spec: RunSpec, iteration: int) -> dict[str, float]:
+    params = jax.vmap(trainer.agent_params)(state)
+    mask = jnp.ones((trainer.env.layout.num_droppable,))
+    keys = jax.random.split(jax.random.PRNGKey(10_000 + iteration), spec.num_seeds)
+    out = jax.device_get(evaluate(params, mask, keys))
+    per_seed = out["return"].mean(-1)
+    return {"eval/return": float(per_seed.mean()), "eval/return_std": float(out["return"].std()),
+            "eval/return_seed_std": float(per_seed.std()), "eval/fall_rate": float(out["fell"].mean())}
+
+
+def _rows(metrics, iteration: int, steps_per_it: int, elapsed: float) -> list[dict[str, Any]]:
+    n = next(iter(metrics.values())).shape[1]  # metrics leaves [seeds, n]
+    rows = []
+    for i in range(n):
+        it = iteration + i + 1
+        row = {"iteration": it, "env_steps": it * steps_per_it, "time_s": elapsed}
+        row.update({k: float(np.mean(v[:, i])) for k, v in metrics.items()})
+        rows.append(row)
+    return rows
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", unit_scale=True, dynamic_ncols=True,
+                file=sys.stderr, desc="train")
+
+
+def _update_bar(bar, n: int, row: dict[str, Any], rows) -> None:
+    if bar is None:
+        return
+    bar.update(n)
+    last_eval = next((r["eval/return"] for r in reversed(rows) if "eval/return" in r), float("nan"))
+    bar.set_postfix(ret=f"{row.get('train/episode_return', float('nan')):.1f}",
+                    eval=f"{last_eval:.1f}", refresh=False)

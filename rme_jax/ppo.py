@@ -1,0 +1,373 @@
+"""PPO with modality dropout, compiled into one training scan.
+
+The data path of one iteration, top to bottom in this file:
+
+1. ``_unroll``: ``rollouts_per_iteration`` unrolls of ``unroll_length`` steps of all envs.
+   Every env carries the modality mask it drew (from a key) when its episode began; the mask
+   travels with each transition. Finished episodes restart from fresh reset states drawn once
+   per unroll (new initial state, new mask), so episodes never repeat a start.
+2. ``compute_gae`` on the scaled rewards, bootstrapping from the value of the true next
+   observation (also at time-limit truncations).
+3. ``update_epochs`` passes of minibatch SGD on ``ppo_loss`` over whole sequences (so an LSTM
+   policy re-runs each sequence from the carry stored at its start).
+
+``make_train(cfg, env)`` returns a :class:`PPOTrainer` (the contract in :mod:`rme_jax.algo`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from brax.training.acme import running_statistics, specs
+from flax import struct
+
+from rme_jax import masks as masks_lib
+from rme_jax.config import field
+from rme_jax.encoder import EncoderConfig
+from rme_jax.networks import Actor, Critic, gaussian_entropy, gaussian_log_prob
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """PPO hyper-parameters (defaults: MuJoCo Playground's DM Control PPO settings)."""
+
+    total_env_steps: int = field(60_000_000, "environment steps of the whole run (all envs)")
+    num_envs: int = field(2048, "parallel environments")
+    unroll_length: int = field(30, "steps per env per unroll (the sequence length of an update)")
+    rollouts_per_iteration: int = field(16, "unrolls collected before each update phase")
+    num_minibatches: int = field(32, "minibatches per epoch (split over sequences)")
+    update_epochs: int = field(16, "passes over the collected data per iteration")
+    chunk_iterations: int = field(4, "iterations per compiled chunk; logs and checkpoints between chunks")
+    discount: float = field(0.995, "discount factor")
+    gae_lambda: float = field(0.95, "GAE lambda")
+    clip_eps: float = field(0.3, "PPO ratio clip")
+    learning_rate: float = field(1e-3, "Adam learning rate")
+    entropy_cost: float = field(1e-2, "entropy bonus weight")
+    value_cost: float = field(0.5, "value loss weight")
+    max_grad_norm: float = field(1.0, "global gradient-norm clip")
+    reward_scaling: float = field(10.0, "rewards are multiplied by this before GAE")
+    normalize_observations: bool = field(True, "running mean/std normalisation of observations")
+    encoder: EncoderConfig = field(
+        EncoderConfig(kind="rme", d_model=128, num_heads=4, ff_dim=256, hidden=(256,)),
+        "policy observation encoder")
+    policy_hidden: tuple[int, ...] = field((128, 128), "policy MLP after the encoder")
+    value_hidden: tuple[int, ...] = field((256, 256, 256, 256, 256), "value MLP")
+    lstm_size: int = field(0, "LSTM width of a recurrent policy (2 layers); 0 = feed-forward")
+    privileged_critic: bool = field(True, "critic sees the unmasked observation (training only)")
+    dropout: bool = field(True, "modality dropout during training")
+    dropout_p: float = field(0.5, "drop probability of each sensor in the chosen subset")
+    eval_envs: int = field(128, "environments per evaluation")
+    eval_every: int = field(1, "evaluate every this many chunks (0: only at the end)")
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.num_envs * self.unroll_length * self.rollouts_per_iteration
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, -(-self.total_env_steps // self.env_steps_per_iteration))
+
+    def __post_init__(self):
+        seqs = self.num_envs * self.rollouts_per_iteration
+        if seqs % self.num_minibatches:
+            raise ValueError(f"num_envs * rollouts_per_iteration = {seqs} is not divisible by "
+                             f"num_minibatches = {self.num_minibatches}")
+
+
+def preset(env_name: str, small: bool = False) -> Config:
+    """Per-environment defaults; ``small`` gives a CPU-sized run of the same algorithm."""
+    if env_name == "cassie":
+        cfg = Config(total_env_steps=200_000_000, num_envs=4096, unroll_length=32,
+                     rollouts_per_iteration=4, num_minibatches=16, update_epochs=4,
+                     discount=0.99, learning_rate=3e-4, entropy_cost=1e-3, reward_scaling=1.0,
+                     clip_eps=0.2, lstm_size=128, policy_hidden=(128,), chunk_iterations=10)
+    else:
+        cfg = Config()
+    if small:
+        cfg = dataclasses.replace(cfg, total_env_steps=2_000_000, num_envs=32, unroll_length=30,
+                                  rollouts_per_iteration=4, num_minibatches=4, update_epochs=4,
+                                  chunk_iterations=4, eval_envs=8, eval_every=4)
+    return cfg
+
+
+# --- state -------------------------------------------------------------------------------------
+@struct.dataclass
+class RolloutState:
+    env_state: Any  # brax State, batched [B]
+    mask: jax.Array  # [B, K] mask of each env's current episode
+    first: jax.Array  # [B] bool: the current observation starts an episode
+    carry: Any  # LSTM carry [B, ...] or ()
+    episode_return: jax.Array  # [B] undiscounted return so far
+    episode_length: jax.Array  # [B]
+
+
+@struct.dataclass
+class TrainState:
+    params: dict  # {'actor': ..., 'critic': ...}
+    opt_state: Any
+    normalizer: running_statistics.RunningStatisticsState
+    rollout: RolloutState
+    key: jax.Array
+    iteration: jax.Array
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array  # raw observation [.., O]
+    next_obs: jax.Array  # raw observation after the step (before any auto-reset) [.., O]
+    mask: jax.Array  # [.., K] mask the behaviour policy saw
+    first: jax.Array  # [..] obs starts an episode
+    u: jax.Array  # pre-tanh action sample [.., A]
+    log_prob: jax.Array  # behaviour log-prob of u [..]
+    reward: jax.Array
+    terminated: jax.Array  # episode ended by the task (no bootstrap)
+    done: jax.Array  # terminated or truncated (GAE does not cross it)
+    nan: jax.Array  # the step blew up in the simulator
+
+
+# --- pure math ---------------------------------------------------------------------------------
+def compute_gae(rewards, values, next_values, terminated, done, discount, lam):
+    """Generalised advantage estimation along axis 0 (time).
+
+    delta_t = r_t + discount * (1 - terminated_t) * V(s'_t) - V(s_t)
+    A_t = delta_t + discount * lam * (1 - done_t) * A_{t+1},   A_T = 0.
+    Args: all [T, ...]. Returns (advantages, value targets = advantages + values), [T, ...].
+    """
+    deltas = rewards + discount * (1.0 - terminated) * next_values - values
+
+    def backward(adv_next, x):
+        delta, d = x
+        adv = delta + discount * lam * (1.0 - d) * adv_next
+        return adv, adv
+
+    _, adv = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, done), reverse=True)
+    return adv, adv + values
+
+
+def ppo_policy_loss(log_prob, old_log_prob, advantages, clip_eps):
+    """Clipped surrogate, -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)), r = exp(lp - lp_old)."""
+    ratio = jnp.exp(log_prob - old_log_prob)
+    unclipped = ratio * advantages
+    clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages
+    return -jnp.mean(jnp.minimum(unclipped, clipped)), ratio
+
+
+# --- trainer -----------------------------------------------------------------------------------
+class PPOAgent:
+    """Acting interface (rme_jax.algo.Agent); params = {'actor', 'normalizer'}."""
+
+    def __init__(self, actor: Actor, normalize: bool):
+        self.actor, self.normalize = actor, normalize
+
+    def init_carry(self, params, num_envs: int):
+        return self.actor.init_carry(num_envs)
+
+    def act(self, params, obs, mask, carry, reset, key, deterministic: bool = True):
+        if self.normalize:
+            obs = running_statistics.normalize(obs, params["normalizer"])
+        loc, scale, carry = self.actor.apply(params["actor"], obs[:, None], mask[:, None],
+                                             reset[:, None], carry)
+        loc, scale = loc[:, 0], scale[:, 0]
+        u = loc if deterministic else loc + scale * jax.random.normal(key, loc.shape)
+        return jnp.tanh(u), carry
+
+
+class PPOTrainer:
+    def __init__(self, cfg: Config, env):
+        self.cfg, self.env = cfg, env
+        self.layout = env.layout
+        self.actor = Actor(self.layout, cfg.encoder, cfg.policy_hidden, env.action_size,
+                           lstm_size=cfg.lstm_size)
+        self.critic = Critic(cfg.value_hidden)
+        self.agent = PPOAgent(self.actor, cfg.normalize_observations)
+        self.optimizer = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                                     optax.adam(cfg.learning_rate))
+        self.env_steps_per_iteration = cfg.env_steps_per_iteration
+        self.num_iterations = cfg.num_iterations
+        self._reset = jax.vmap(env.reset)
+        self._step = jax.vmap(env.step)
+
+    # --- helpers -----------------------------------------------------------------------------
+    def _normalize(self, normalizer, obs):
+        if not self.cfg.normalize_observations:
+            return obs
+        return running_statistics.normalize(obs, normalizer)
+
+    def _critic_input(self, obs_n, mask):
+        if self.cfg.privileged_critic:
+            return obs_n
+        masked, _ = masks_lib.apply_mask(obs_n, mask, self.layout)
+        return jnp.concatenate([masked, mask], axis=-1)
+
+    def _draw_masks(self, key, num):
+        return masks_lib.maybe_sample_masks(key, self.layout, self.cfg.dropout_p, num,
+                                            self.cfg.dropout)
+
+    def agent_params(self, state: TrainState):
+        return {"actor": state.params["actor"], "normalizer": state.normalizer}
+
+    def iteration(self, state: TrainState):
+        return state.iteration
+
+    # --- init --------------------------------------------------------------------------------
+    def init(self, key: jax.Array) -> TrainState:
+        cfg, n = self.cfg, self.cfg.num_envs
+        key, k_env, k_mask, k_actor, k_critic = jax.random.split(key, 5)
+        env_state = self._reset(jax.random.split(k_env, n))
+        mask = self._draw_masks(k_mask, n)
+        obs = env_state.obs
+        carry = self.actor.init_carry(n)
+        actor_params = self.actor.init(k_actor, obs[:1, None], mask[:1, None],
+                                       jnp.ones((1, 1), bool), self.actor.init_carry(1))
+        critic_params = self.critic.init(k_critic, self._critic_input(obs[:1], mask[:1]))
+        params = {"actor": actor_params, "critic": critic_params}
+        rollout = RolloutState(env_state=env_state, mask=mask, first=jnp.ones((n,), bool),
+                               carry=carry, episode_return=jnp.zeros((n,)),
+                               episode_length=jnp.zeros((n,)))
+        normalizer = running_statistics.init_state(specs.Array((self.layout.obs_size,), jnp.float32))
+        return TrainState(params=params, opt_state=self.optimizer.init(params),
+                          normalizer=normalizer, rollout=rollout, key=key,
+                          iteration=jnp.zeros((), jnp.int32))
+
+    # --- acting ------------------------------------------------------------------------------
+    def _env_step(self, params, normalizer, reset_pool, rs: RolloutState, key):
+        obs = rs.env_state.obs
+        obs_n = self._normalize(normalizer, obs)
+        loc, scale, carry = self.actor.apply(params["actor"], obs_n[:, None], rs.mask[:, None],
+                                             rs.first[:, None], rs.carry)
+        loc, scale = loc[:, 0], scale[:, 0]
+        u = loc + scale * jax.random.normal(key, loc.shape)
+        nxt = self._step(rs.env_state, jnp.tanh(u))
+        done = nxt.done
+        truncation = nxt.info["truncation"]
+        tr = Transition(obs=obs, next_obs=nxt.obs, mask=rs.mask, first=rs.first, u=u,
+                        log_prob=gaussian_log_prob(u, loc, scale), reward=nxt.reward,
+                        terminated=done * (1.0 - truncation), done=done, nan=nxt.info["nan"])
+        ep_ret = rs.episode_return + nxt.reward
+        ep_len = rs.episode_length + 1
+        finished = {"return": jnp.sum(ep_ret * done), "length": jnp.sum(ep_len * done),
+                    "count": jnp.sum(done)}
+        pool_state, pool_mask = reset_pool
+        is_done = done > 0.5
+        env_state = jax.tree.map(
+            lambda a, b: jnp.where(is_done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+            pool_state, nxt)
+        rs = RolloutState(env_state=env_state,
+                          mask=jnp.where(is_done[:, None], pool_mask, rs.mask),
+                          first=is_done, carry=carry,
+                          episode_return=ep_ret * (1.0 - done),
+                          episode_length=ep_len * (1.0 - done))
+        step_metrics = {k: jnp.mean(v) for k, v in nxt.metrics.items()}
+        return rs, (tr, finished, step_metrics)
+
+    def _unroll(self, params, normalizer, rs: RolloutState, key):
+        """One unroll of ``unroll_length`` steps; returns transitions [T, B] and the carry at
+        the unroll's start (for recurrent policies)."""
+        cfg = self.cfg
+        k_reset, k_mask, k_steps = jax.random.split(key, 3)
+        pool = (self._reset(jax.random.split(k_reset, cfg.num_envs)),
+                self._draw_masks(k_mask, cfg.num_envs))
+        carry0 = rs.carry
+        step = functools.partial(self._env_step, params, normalizer, pool)
+        rs, (tr, finished, step_metrics) = jax.lax.scan(
+            step, rs, jax.random.split(k_steps, cfg.unroll_length))
+        return rs, (tr, carry0, finished, step_metrics)
+
+    # --- learning ----------------------------------------------------------------------------
+    def _loss(self, params, normalizer, mb, key):
+        tr, carry0, adv, targets = mb  # tr leaves [Bm, T, ...]
+        cfg = self.cfg
+        obs_n = self._normalize(normalizer, tr.obs)
+        loc, scale, _ = self.actor.apply(params["actor"], obs_n, tr.mask, tr.first, carry0,
+                                         train=True, rngs={"dropout": key})
+        log_prob = gaussian_log_prob(tr.u, loc, scale)
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        pg_loss, ratio = ppo_policy_loss(log_prob, tr.log_prob, adv, cfg.clip_eps)
+        values = self.critic.apply(params["critic"], self._critic_input(obs_n, tr.mask))
+        v_loss = 0.5 * jnp.mean((values - targets) ** 2)
+        entropy = jnp.mean(gaussian_entropy(scale))
+        total = pg_loss + cfg.value_cost * v_loss - cfg.entropy_cost * entropy
+        return total, {"loss/policy": pg_loss, "loss/value": v_loss, "loss/entropy": entropy,
+                       "loss/approx_kl": jnp.mean((ratio - 1.0) - jnp.log(ratio)),
+                       "loss/clip_frac": jnp.mean(jnp.abs(ratio - 1.0) > cfg.clip_eps)}
+
+    def _advantages(self, params, normalizer, tr: Transition):
+        """tr leaves [N, T, ...] -> advantages, targets [N, T]."""
+        cfg = self.cfg
+        v_in = self._critic_input(self._normalize(normalizer, tr.obs), tr.mask)
+        nv_in = self._critic_input(self._normalize(normalizer, tr.next_obs), tr.mask)
+        values = self.critic.apply(params["critic"], v_in)
+        next_values = self.critic.apply(params["critic"], nv_in)
+        swap = lambda x: jnp.swapaxes(x, 0, 1)  # GAE runs over time on axis 0
+        adv, targets = compute_gae(swap(tr.reward * cfg.reward_scaling), swap(values),
+                                   swap(next_values), swap(tr.terminated), swap(tr.done),
+                                   cfg.discount, cfg.gae_lambda)
+        return swap(adv), swap(targets)
+
+    def _iteration(self, ts: TrainState, _):
+        cfg = self.cfg
+        key, k_roll, k_update = jax.random.split(ts.key, 3)
+        rs, (tr, carry0, finished, step_metrics) = jax.lax.scan(
+            lambda rs, k: self._unroll(ts.params, ts.normalizer, rs, k),
+            ts.rollout, jax.random.split(k_roll, cfg.rollouts_per_iteration))
+        # tr leaves [R, T, B, ...] -> sequences [R * B, T, ...]; carry0 [R, B, ...] -> [R * B, ...]
+        tr = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1,) + x.shape[1:2] + x.shape[3:]), tr)
+        carry0 = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), carry0)
+        normalizer = ts.normalizer
+        if cfg.normalize_observations:
+            normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
+        adv, targets = self._advantages(ts.params, normalizer, tr)
+
+        num_seq = tr.reward.shape[0]
+        grad_fn = jax.grad(self._loss, has_aux=True)
+
+        def sgd_step(carry, mb_and_key):
+            params, opt_state = carry
+            mb, k = mb_and_key
+            grads, metrics = grad_fn(params, normalizer, mb, k)
+            updates, opt_state = self.optimizer.update(grads, opt_state, params)
+            metrics["grad_norm"] = optax.global_norm(grads)
+            return (optax.apply_updates(params, updates), opt_state), metrics
+
+        def epoch(carry, k):
+            k_perm, k_drop = jax.random.split(k)
+            perm = jax.random.permutation(k_perm, num_seq)
+            shuffled = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]),
+                                    (tr, carry0, adv, targets))
+            return jax.lax.scan(sgd_step, carry, (shuffled, jax.random.split(k_drop, cfg.num_minibatches)))
+
+        (params, opt_state), losses = jax.lax.scan(
+            epoch, (ts.params, ts.opt_state), jax.random.split(k_update, cfg.update_epochs))
+
+        count = finished["count"].sum()
+        metrics = {k: v.mean() for k, v in losses.items()}
+        metrics.update({k: v.mean() for k, v in step_metrics.items()})
+        metrics.update({
+            "train/episode_return": finished["return"].sum() / jnp.maximum(count, 1.0),
+            "train/episode_length": finished["length"].sum() / jnp.maximum(count, 1.0),
+            "train/episodes": count,
+            "train/reward": tr.reward.mean(),
+            "train/nan_resets": tr.nan.sum(),
+            "train/mask_present": tr.mask.mean(),
+        })
+        ts = TrainState(params=params, opt_state=opt_state, normalizer=normalizer, rollout=rs,
+                        key=key, iteration=ts.iteration + 1)
+        return ts, metrics
+
+    # --- the contract of rme_jax.algo.Trainer ------------------------------------------------
+    def run_chunk(self, state: TrainState, num_iterations: int | None = None):
+        n = num_iterations or self.cfg.chunk_iterations
+        return jax.lax.scan(self._iteration, state, None, length=n)
+
+    def train(self, key: jax.Array):
+        return self.run_chunk(self.init(key), self.num_iterations)
+
+
+def make_train(cfg: Config, env) -> PPOTrainer:
+    return PPOTrainer(cfg, env)

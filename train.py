@@ -1,0 +1,137 @@
+#!/usr/bin/env python
+"""Train a sensor-failure-robust policy on a batched MJX environment.
+
+Examples:
+  python train.py                                    # walker-walk, PPO, RME + modality dropout
+  python train.py --env cassie --algo ppo            # Cassie, LSTM policy, RME
+  python train.py --env walker-walk --algo tdmpc2 --encoder rme
+  python train.py --encoder mlp --no-dropout         # zero-imputation baseline
+  python train.py --num-seeds 4 --steps 20000000     # four seeds in one program
+  python train.py --resume runs/walker-walk-ppo-rme-20261212-101500
+  python train.py --env-set episode_length=500 --lr 3e-4 --encoder.d-model 256
+
+Every field of the algorithm's config has a flag (see --help with --algo); --preset picks the
+per-environment defaults those flags edit ('auto' picks a small config on a CPU-only machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import typing
+
+import envs as envs_lib
+from rme_jax import config as config_lib
+from rme_jax import driver
+from rme_jax.runlog import new_run_dir
+
+def _base_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                allow_abbrev=False, add_help=False)
+    p.add_argument("--env", default="walker-walk", help=f"environment: {', '.join(envs_lib.names())}")
+    p.add_argument("--algo", default="ppo", help=f"algorithm: {', '.join(driver.ALGOS)}")
+    p.add_argument("--preset", default="auto", choices=("auto", "default", "cpu"),
+                   help="hyper-parameter preset: 'default' (GPU scale), 'cpu' (small, minutes on a "
+                        "CPU), 'auto' (cpu when JAX sees no accelerator)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the run")
+    p.add_argument("--num-seeds", type=int, default=1, help="seeds trained side by side (vmap)")
+    p.add_argument("--run-dir", default=None, help="run directory (default: runs/<env>-<algo>-...)")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue this run")
+    p.add_argument("--resume-step", type=int, default=None, help="with --resume: checkpoint step")
+    p.add_argument("--no-dropout", action="store_true", help="disable modality dropout")
+    p.add_argument("--checkpoint-every", type=int, default=1, help="checkpoint every N chunks")
+    p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override an environment config field (repeatable)")
+    p.add_argument("--max-chunks", type=int, default=None, help="stop after N chunks (resumable)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _full_parser(algo_mod) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(parents=[_base_parser()], description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                allow_abbrev=False)
+    short = p.add_argument_group("shortcuts")
+    short.add_argument("--encoder", dest="encoder.kind", default=None,
+                       help="encoder kind (= --encoder.kind): rme, rme-tokens, mlp, mlp-sd, mlp-netdrop")
+    short.add_argument("--steps", dest="total_env_steps", type=int, default=None,
+                       help="total environment steps (= --total-env-steps)")
+    short.add_argument("--lr", dest="learning_rate", type=float, default=None,
+                       help="learning rate (= --learning-rate)")
+    config_lib.add_arguments(p, algo_mod.Config)
+    return p
+
+
+def _parse_env_sets(env_name: str, items: list[str]) -> dict:
+    cfg = envs_lib.default_config(env_name)
+    hints = typing.get_type_hints(type(cfg))
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--env-set expects FIELD=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        if key not in hints:
+            raise SystemExit(f"unknown field {key!r} of {type(cfg).__name__}; valid: "
+                             f"{', '.join(f.name for f in dataclasses.fields(cfg))}")
+        out[key] = config_lib._parser_for(hints[key])(value)
+    return out
+
+
+def _pick_preset(algo_mod, env: str, preset: str):
+    if preset == "auto":
+        import jax
+
+        preset = "cpu" if jax.default_backend() == "cpu" else "default"
+        print(f"preset: {preset} (JAX backend: {jax.default_backend()})", file=sys.stderr)
+    return algo_mod.preset(env, small=(preset == "cpu"))
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    base, _ = _base_parser().parse_known_args(argv)
+    if base.env not in envs_lib.names():
+        raise SystemExit(f"unknown environment {base.env!r}; valid: {', '.join(envs_lib.names())}")
+    if base.algo not in driver.ALGOS:
+        raise SystemExit(f"unknown algorithm {base.algo!r}; valid: {', '.join(driver.ALGOS)}")
+    algo_mod = driver.algo_module(base.algo)
+    args = _full_parser(algo_mod).parse_args(argv)
+    overrides = {k: v for k, v in vars(args).items()
+                 if k in config_lib.flatten_names(algo_mod.Config) and v is not None}
+    if args.no_dropout:
+        overrides["dropout"] = False
+
+    if args.resume:
+        spec = driver.load_spec(args.resume)
+        changed = {k: v for k, v in overrides.items()
+                   if config_lib.flatten(spec.algo_config).get(k) != v}
+        frozen = sorted(k for k in changed if k not in driver.RESUMABLE_CHANGES)
+        if frozen:
+            raise SystemExit(f"cannot change {frozen} when resuming (they define the network or "
+                             f"the data); allowed: {', '.join(driver.RESUMABLE_CHANGES)}")
+        spec = dataclasses.replace(spec, algo_config=config_lib.apply_overrides(spec.algo_config, changed))
+        run_dir = args.resume
+    else:
+        cfg = config_lib.apply_overrides(_pick_preset(algo_mod, args.env, args.preset), overrides)
+        spec = driver.RunSpec(env=args.env, algo=args.algo, algo_config=cfg,
+                              env_overrides=_parse_env_sets(args.env, args.env_set),
+                              seed=args.seed, num_seeds=args.num_seeds,
+                              checkpoint_every=args.checkpoint_every)
+        run_dir = args.run_dir or new_run_dir(args.env, args.algo, cfg.encoder.kind)
+        os.makedirs(run_dir, exist_ok=True)
+    print(f"run directory: {run_dir}", file=sys.stderr)
+    try:
+        driver.run(spec, run_dir, resume=bool(args.resume), resume_step=args.resume_step,
+                   max_chunks=args.max_chunks, progress=not args.quiet)
+    except KeyboardInterrupt:
+        return 130
+    except (driver.CheckpointError, driver.TrainingDiverged) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"done: {run_dir}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
