@@ -45,6 +45,8 @@ def _base_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an environment config field (repeatable)")
     p.add_argument("--max-chunks", type=int, default=None, help="stop after N chunks (resumable)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop after this much wall-clock time, at a chunk boundary (resumable)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -89,7 +91,25 @@ def _pick_preset(algo_mod, env: str, preset: str):
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    try:
+        spec, run_dir, args = _setup(sys.argv[1:] if argv is None else argv)
+    except (ValueError, FileNotFoundError) as e:  # bad names, fields or paths: say what is valid
+        raise SystemExit(f"error: {e}")
+    print(f"run directory: {run_dir}", file=sys.stderr)
+    try:
+        driver.run(spec, run_dir, resume=bool(args.resume), resume_step=args.resume_step,
+                   max_chunks=args.max_chunks, progress=not args.quiet,
+                   max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
+    except KeyboardInterrupt:
+        return 130
+    except (driver.CheckpointError, driver.TrainingDiverged) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"done: {run_dir}", file=sys.stderr)
+    return 0
+
+
+def _setup(argv):
     base, _ = _base_parser().parse_known_args(argv)
     if base.env not in envs_lib.names():
         raise SystemExit(f"unknown environment {base.env!r}; valid: {', '.join(envs_lib.names())}")
@@ -120,17 +140,7 @@ def main(argv=None) -> int:
                               checkpoint_every=args.checkpoint_every)
         run_dir = args.run_dir or new_run_dir(args.env, args.algo, cfg.encoder.kind)
         os.makedirs(run_dir, exist_ok=True)
-    print(f"run directory: {run_dir}", file=sys.stderr)
-    try:
-        driver.run(spec, run_dir, resume=bool(args.resume), resume_step=args.resume_step,
-                   max_chunks=args.max_chunks, progress=not args.quiet)
-    except KeyboardInterrupt:
-        return 130
-    except (driver.CheckpointError, driver.TrainingDiverged) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"done: {run_dir}", file=sys.stderr)
-    return 0
+    return spec, run_dir, args
 
 
 if __name__ == "__main__":

@@ -65,6 +65,20 @@ def state_is_finite(data: mjx.Data) -> jax.Array:
     return jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
 
 
+def nan_guard(finite, obs, reward, terminated, metrics):
+    """Where ``finite`` is False: zero observation, reward and metrics, end the episode.
+
+    Returns (obs, reward, terminated, metrics, nan flag). The trainer's auto-reset then replaces
+    the broken state, so no NaN reaches a loss.
+    """
+    finite = finite & jnp.isfinite(obs).all() & jnp.isfinite(reward)
+    obs = jnp.where(finite, obs, 0.0)
+    reward = jnp.where(finite, reward, 0.0)
+    metrics = jax.tree.map(lambda m: jnp.where(finite, m, 0.0), metrics)
+    terminated = jnp.where(finite, terminated, 1.0)
+    return obs, reward, terminated, metrics, 1.0 - finite.astype(jnp.float32)
+
+
 class MjxEnv(Env):
     """Base of every rme_jax environment (brax ``Env`` interface, MJX physics)."""
 
@@ -123,16 +137,15 @@ class MjxEnv(Env):
             repeat, init, None, length=self.config.action_repeat)
         obs = obs[-1]
 
-        finite = state_is_finite(data) & jnp.isfinite(obs).all() & jnp.isfinite(reward)
-        obs = jnp.where(finite, obs, 0.0)
-        reward = jnp.where(finite, reward, 0.0)
-        metrics = jax.tree.map(lambda m: jnp.where(finite, m, 0.0), metrics)
-        terminated = jnp.where(finite, terminated, 1.0)
+        obs, reward, terminated, metrics, nan = nan_guard(
+            state_is_finite(data), obs, reward, terminated, metrics)
 
         t = state.info["t"] + 1
         truncation = ((t >= self.config.episode_length) & (terminated == 0)).astype(jnp.float32)
         done = jnp.maximum(terminated, truncation)
-        info = dict(info, t=t, truncation=truncation, nan=1.0 - finite.astype(jnp.float32))
+        info = dict(info, t=t, truncation=truncation, nan=nan)
+        # Keep metrics that wrappers (e.g. brax's training wrappers) added to the state.
+        metrics = {**state.metrics, **metrics}
         return state.replace(pipeline_state=data, obs=obs, reward=reward, done=done,
                              metrics=metrics, info=info)
 

@@ -107,12 +107,16 @@ class TrainingDiverged(RuntimeError):
 
 
 def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | None = None,
-        max_chunks: int | None = None, progress: bool = True, log=print) -> Any:
+        max_chunks: int | None = None, max_seconds: float | None = None, progress: bool = True,
+        log=print) -> Any:
     """Train (or resume) the run in ``run_dir``; returns the final stacked training state.
 
-    ``max_chunks`` stops after that many chunks (the run stays resumable), as an interruption
-    would. Ctrl-C saves the last completed chunk before exiting.
+    ``max_chunks`` / ``max_seconds`` stop after that many chunks / that much wall-clock time
+    (the run stays resumable), as an interruption would. Ctrl-C saves the last completed chunk
+    before exiting. Metrics' ``time_s`` is wall-clock time of the run (compilation, evaluation
+    and checkpointing included), summed over resumed sessions.
     """
+    start = time.time()
     cfg = spec.algo_config
     env, trainer = build(spec)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
@@ -125,55 +129,55 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         like = jax.eval_shape(init, keys)
         state, meta = ckpt.restore(like, resume_step,
                                    expect={k: meta_base[k] for k in ("env", "algo", "num_seeds")})
-        elapsed = float(meta.get("elapsed_s", 0.0))
+        prior = float(meta.get("elapsed_s", 0.0))
         iteration = int(meta["iteration"])
         metrics_log.truncate_after(iteration)
         log(f"resumed {run_dir} at iteration {iteration} ({iteration * trainer.env_steps_per_iteration:,} env steps)")
     write_json_atomic(os.path.join(run_dir, "config.json"), spec.to_json())
     if not resume:
-        t0 = time.time()
-        state = jax.block_until_ready(init(keys))
-        elapsed, iteration = time.time() - t0, 0
+        state = jax.block_until_ready(_strong_types(init(keys)))
+        prior, iteration = 0.0, 0
+    elapsed = lambda: prior + time.time() - start  # noqa: E731
 
-    evaluate = _make_eval(env, trainer)
+    evaluate = _make_eval(env, trainer) if cfg.eval_envs else None
     chunk_fns: dict[int, Any] = {}
     total = trainer.num_iterations
     steps_per_it = trainer.env_steps_per_iteration
     bar = _progress(total * steps_per_it, iteration * steps_per_it, progress)
     chunks_done = 0
     try:
-        while iteration < total and (max_chunks is None or chunks_done < max_chunks):
+        while iteration < total and (max_chunks is None or chunks_done < max_chunks) \
+                and (max_seconds is None or time.time() - start < max_seconds):
             n = min(cfg.chunk_iterations, total - iteration)
             if n not in chunk_fns:
                 chunk_fns[n] = jax.jit(jax.vmap(functools.partial(trainer.run_chunk, num_iterations=n)),
                                        donate_argnums=0)
-            t0 = time.time()
             new_state, metrics = chunk_fns[n](state)
             metrics = jax.device_get(metrics)
-            elapsed += time.time() - t0
             if not all(np.isfinite(v).all() for k, v in metrics.items() if k.startswith("loss/")):
                 raise TrainingDiverged(
                     f"non-finite losses in iterations {iteration}..{iteration + n}; the last good "
                     f"checkpoint is kept in {ckpt.directory} (step {ckpt.latest_step()})")
             state = new_state
-            rows = _rows(metrics, iteration, steps_per_it, elapsed)
+            rows = _rows(metrics, iteration, steps_per_it, elapsed())
             iteration += n
             chunks_done += 1
             last = iteration >= total
-            if last or (cfg.eval_every and chunks_done % cfg.eval_every == 0):
+            if cfg.eval_envs and (last or (cfg.eval_every and chunks_done % cfg.eval_every == 0)):
                 t_eval = time.time()
                 rows[-1].update(_run_eval(evaluate, trainer, state, spec, iteration))
                 rows[-1]["eval/seconds"] = time.time() - t_eval
             metrics_log.append(rows)
             if last or chunks_done % spec.checkpoint_every == 0:
-                ckpt.save(iteration, state, dict(meta_base, iteration=iteration, elapsed_s=elapsed))
+                ckpt.save(iteration, state, dict(meta_base, iteration=iteration, elapsed_s=elapsed()))
+            _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
             metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
             _update_bar(bar, n * steps_per_it, rows[-1], metrics_log.rows)
     except KeyboardInterrupt:
         saved = ckpt.latest_step()
         if saved != iteration:
             try:  # the state of the chunk in flight was donated; the last completed one is kept
-                ckpt.save(iteration, state, dict(meta_base, iteration=iteration, elapsed_s=elapsed))
+                ckpt.save(iteration, state, dict(meta_base, iteration=iteration, elapsed_s=elapsed()))
                 saved = iteration
             except RuntimeError:
                 pass
@@ -185,6 +189,23 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             bar.close()
         metrics_log.close()
     return state
+
+
+def _write_summary(run_dir, rows, iteration, steps_per_it, elapsed_s) -> None:
+    stats = jax.devices()[0].memory_stats() or {}
+    evals = [r for r in rows if "eval/return" in r]
+    write_json_atomic(os.path.join(run_dir, "summary.json"), {
+        "iteration": iteration, "env_steps": iteration * steps_per_it, "elapsed_s": elapsed_s,
+        "env_steps_per_s": iteration * steps_per_it / max(elapsed_s, 1e-9),
+        "peak_bytes_in_use": stats.get("peak_bytes_in_use"), "device": str(jax.devices()[0]),
+        "last_eval": evals[-1] if evals else None,
+        "best_eval_return": max((r["eval/return"] for r in evals), default=None)})
+
+
+def _strong_types(state):
+    """Drop weak types (e.g. a normaliser's python-float field), as a restored checkpoint does,
+    so a fresh and a resumed run compile the very same program (and hit XLA's cache)."""
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype=x.dtype), state)
 
 
 def _make_eval(env, trainer):

@@ -62,7 +62,7 @@ class Config:
     privileged_critic: bool = field(True, "critic sees the unmasked observation (training only)")
     dropout: bool = field(True, "modality dropout during training")
     dropout_p: float = field(0.5, "drop probability of each sensor in the chosen subset")
-    eval_envs: int = field(128, "environments per evaluation")
+    eval_envs: int = field(128, "environments per evaluation (0: no evaluation)")
     eval_every: int = field(1, "evaluate every this many chunks (0: only at the end)")
 
     @property

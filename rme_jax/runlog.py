@@ -132,7 +132,8 @@ def plot_curve(rows, path: str, title: str = "") -> None:
         ax.set_xlabel("environment steps" if x == "env_steps" else "wall-clock seconds")
         ax.set_ylabel("episode return")
         ax.grid(alpha=0.3)
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=90)

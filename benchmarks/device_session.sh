@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Runs a list of benchmark steps on the GPU device machine, each under its own time limit,
+# writing compact results to $OUT. Usage (from the repo root, on the device):
+#   bash benchmarks/device_session.sh STEP[:SECONDS] ...
+# Steps: throughput, encoder, ppo, ppo-mlp, brax, cassie-throughput, tdmpc2, sweep
+set -u
+OUT=${OUT:-/tmp/out}
+mkdir -p "$OUT"
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+RUNS=/tmp/runs
+copy_run() {  # copy_run NAME RUN_DIR
+  for f in summary.json metrics.jsonl curve.png; do
+    [ -f "$2/$f" ] && cp "$2/$f" "$OUT/$1_$f"
+  done
+}
+for item in "$@"; do
+  step=${item%%:*}; limit=${item#*:}; [ "$limit" = "$item" ] && limit=300
+  echo "=== $step (limit ${limit}s) $(date +%T)"
+  case $step in
+    throughput)
+      timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 1024,4096,8192 \
+        --physics fast,reference --out "$OUT/env_throughput.json" ;;
+    encoder)
+      timeout "$limit" python3 benchmarks/encoder_bench.py --batch 4096 --ppo-envs 2048 --ppo-reps 3 \
+        --out "$OUT/encoder.json" ;;
+    ppo|ppo-mlp|ppo-8192)
+      extra=""; [ "$step" = ppo-mlp ] && extra="--encoder mlp --no-dropout"
+      [ "$step" = ppo-8192 ] && extra="--num-envs 8192 --rollouts-per-iteration 4"
+      timeout "$limit" python3 train.py --env walker-walk --algo ppo --preset default --quiet \
+        --max-minutes $(( (limit - 20) / 60 )) --run-dir $RUNS/$step $extra ${PPO_FLAGS:-}
+      copy_run "$step" $RUNS/$step ;;
+    brax)
+      timeout "$limit" python3 benchmarks/brax_ppo_walker.py --steps ${BRAX_STEPS:-60000000} --evals 20 \
+        --out "$OUT/brax_ppo.json" ;;
+    cassie-throughput)
+      timeout "$limit" python3 benchmarks/cassie_throughput.py --out "$OUT/cassie_throughput.json" ;;
+    *) echo "unknown step $step" ;;
+  esac
+  echo "=== $step rc=$? $(date +%T)"
+done
+ls -la "$OUT"

@@ -1,0 +1,86 @@
+"""Control steps per second of a vmapped MJX environment under random actions.
+
+One jitted ``lax.scan`` of ``--steps`` control steps over ``--worlds`` environments; compile
+time is measured separately (``lower().compile()``), then the compiled program is timed twice
+and the faster run is reported.
+
+  python benchmarks/env_throughput.py --env walker-walk --worlds 1024,4096,8192 --out results.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import envs  # noqa: E402
+from benchmarks.common import device_info, peak_bytes, table, write  # noqa: E402
+
+
+def physics_presets(env_name: str) -> dict:
+    if env_name.startswith("walker"):
+        from envs.walker import PHYSICS_PRESETS
+
+        return PHYSICS_PRESETS
+    return {"default": None}
+
+
+def measure(env, worlds: int, steps: int) -> dict:
+    def rollout(key):
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, worlds))
+
+        def body(s, k):
+            a = jax.random.uniform(k, (worlds, env.action_size), minval=-1.0, maxval=1.0)
+            s = jax.vmap(env.step)(s, a)
+            return s, s.reward.mean()
+
+        state, r = jax.lax.scan(body, state, jax.random.split(k_act, steps))
+        return r.mean(), state.info["nan"].sum()
+
+    t = time.perf_counter()
+    compiled = jax.jit(rollout).lower(jax.random.PRNGKey(0)).compile()
+    compile_s = time.perf_counter() - t
+    best = float("inf")
+    for i in range(2):
+        t = time.perf_counter()
+        out = jax.block_until_ready(compiled(jax.random.PRNGKey(i + 1)))
+        best = min(best, time.perf_counter() - t)
+    return {"worlds": worlds, "steps": steps, "compile_s": compile_s, "run_s": best,
+            "steps_per_s": worlds * steps / best, "mean_reward": float(out[0]),
+            "nan_resets": int(out[1])}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="walker-walk")
+    p.add_argument("--worlds", default="1024,4096,8192")
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--physics", default=None, help="comma-separated presets (walker: fast,reference)")
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    presets = physics_presets(args.env)
+    names = args.physics.split(",") if args.physics else list(presets)
+    rows = []
+    for name in names:
+        kwargs = {} if presets.get(name) is None else {"physics": presets[name]}
+        env = envs.make(args.env, **kwargs)
+        for w in [int(x) for x in args.worlds.split(",")]:
+            row = {"env": args.env, "physics": name, **measure(env, w, args.steps)}
+            rows.append(row)
+            print(table([row], list(row)), flush=True)
+    info = device_info()
+    info["peak_bytes"] = peak_bytes()
+    write(args.out, {"info": info, "rows": rows})
+    print(f"\n{info['device']} ({info['platform']}, jax {info['jax']})")
+    print(table(rows, ["env", "physics", "worlds", "compile_s", "run_s", "steps_per_s", "nan_resets"]))
+
+
+if __name__ == "__main__":
+    main()

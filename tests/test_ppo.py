@@ -1,0 +1,132 @@
+"""PPO: hand-worked GAE and loss numbers, a probe task learned in seconds, NaN safety."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.base import nan_guard
+from envs.probe import ProbeReach
+from rme_jax import masks, ppo
+from rme_jax.encoder import EncoderConfig
+from rme_jax.evaluation import make_evaluator
+from rme_jax.networks import gaussian_entropy, gaussian_log_prob, tanh_gaussian_log_prob
+
+PROBE_CFG = ppo.Config(
+    total_env_steps=64 * 20 * 4 * 30, num_envs=64, unroll_length=20, rollouts_per_iteration=4,
+    num_minibatches=8, update_epochs=4, chunk_iterations=30, reward_scaling=1.0, discount=0.9,
+    learning_rate=3e-3, entropy_cost=1e-3, dropout_p=0.5, eval_envs=0,
+    encoder=EncoderConfig(kind="rme", d_model=32, num_heads=2, ff_dim=32, hidden=(32,)),
+    policy_hidden=(32,), value_hidden=(64, 64))
+
+
+def test_gae_hand_worked():
+    # gamma 0.9, lambda 0.8 (gamma * lambda = 0.72); the episode terminates at t = 2.
+    # delta0 = 1 + 0.9 * 1.0 - 0.5 = 1.4; delta1 = 2 + 0.9 * 1.5 - 1.0 = 2.35; delta2 = 3 - 1.5 = 1.5
+    # A2 = 1.5; A1 = 2.35 + 0.72 * 1.5 = 3.43; A0 = 1.4 + 0.72 * 3.43 = 3.8696
+    r, v, nv = jnp.array([1.0, 2.0, 3.0]), jnp.array([0.5, 1.0, 1.5]), jnp.array([1.0, 1.5, 2.0])
+    adv, tgt = ppo.compute_gae(r, v, nv, jnp.array([0.0, 0, 1]), jnp.array([0.0, 0, 1]), 0.9, 0.8)
+    np.testing.assert_allclose(adv, [3.8696, 3.43, 1.5], rtol=1e-6)
+    np.testing.assert_allclose(tgt, [4.3696, 4.43, 3.0], rtol=1e-6)
+    # A time-limit truncation after t = 1 bootstraps from V(final obs) = 1.5 and cuts the trace:
+    # delta2 = 3 + 0.9 * 2.0 - 1.5 = 3.3; A2 = 3.3; A1 = 2.35; A0 = 1.4 + 0.72 * 2.35 = 3.092
+    adv, _ = ppo.compute_gae(r, v, nv, jnp.zeros(3), jnp.array([0.0, 1, 0]), 0.9, 0.8)
+    np.testing.assert_allclose(adv, [3.092, 2.35, 3.3], rtol=1e-6)
+
+
+def test_ppo_policy_loss_hand_worked():
+    # ratios 1, 1.5, 0.5; advantages 1, 1, -1; clip 0.2 -> clipped 1, 1.2, 0.8
+    # min(rA, clip(r)A) = 1, 1.2, -0.8 -> loss = -(1.4 / 3)
+    loss, ratio = ppo.ppo_policy_loss(jnp.log(jnp.array([1.0, 1.5, 0.5])), jnp.zeros(3),
+                                      jnp.array([1.0, 1.0, -1.0]), 0.2)
+    np.testing.assert_allclose(ratio, [1.0, 1.5, 0.5], rtol=1e-6)
+    assert float(loss) == pytest.approx(-1.4 / 3, rel=1e-6)
+
+
+def test_tanh_gaussian_density_by_hand():
+    u, loc, scale = 0.3, 0.1, 0.5
+    normal = math.exp(-0.5 * ((u - loc) / scale) ** 2) / (scale * math.sqrt(2 * math.pi))
+    want = math.log(normal / (1 - math.tanh(u) ** 2))  # change of variables a = tanh(u)
+    got = tanh_gaussian_log_prob(jnp.array([u]), jnp.array([loc]), jnp.array([scale]))
+    assert float(got) == pytest.approx(want, rel=1e-5)
+    assert float(gaussian_log_prob(jnp.array([u]), jnp.array([loc]), jnp.array([scale]))) == \
+        pytest.approx(math.log(normal), rel=1e-6)
+    assert float(gaussian_entropy(jnp.array([scale]))) == pytest.approx(
+        0.5 * math.log(2 * math.pi * math.e * scale**2), rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def probe_run():
+    env = envs.make("probe-reach")
+    trainer = ppo.make_train(PROBE_CFG, env)
+    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    return env, trainer, state, jax.device_get(metrics)
+
+
+def test_ppo_learns_the_probe_task_and_survives_a_failed_sensor(probe_run):
+    env, trainer, state, metrics = probe_run
+    assert np.isfinite(np.stack([v for k, v in metrics.items() if k.startswith("loss/")])).all()
+    evaluate = jax.jit(make_evaluator(env, trainer.agent, 256))
+    params = trainer.agent_params(state)
+    ret = {name: float(evaluate(params, jnp.asarray(masks.failure_mask(env.layout, name)),
+                                jax.random.PRNGKey(1))["return"].mean())
+           for name in ("none", "position", "position_copy", "target")}
+    print("probe returns by failure:", ret)
+    # A random policy scores about 13; reaching and holding the target about 19.
+    assert ret["none"] > 17.5, ret
+    assert ret["position"] > 17.0 and ret["position_copy"] > 17.0, ret  # redundant sensor used
+    assert ret["target"] < ret["none"] - 1.0, ret  # without the target there is nothing to reach
+    assert metrics["train/episode_return"][-5:].mean() > metrics["train/episode_return"][:2].mean() + 2
+
+
+class _BlowUpProbe(ProbeReach):
+    """A probe whose 'simulator' returns NaN when the point leaves [-1.2, 1.2]."""
+
+    def step(self, state, action):
+        nxt = super().step(state, action)
+        blown = jnp.abs(nxt.info["x"]) > 1.2
+        obs = jnp.where(blown, jnp.nan, nxt.obs)
+        obs, reward, terminated, metrics, nan = nan_guard(~blown, obs, nxt.reward, nxt.done * 0.0,
+                                                          nxt.metrics)
+        trunc = nxt.info["truncation"] * (1.0 - terminated)
+        info = dict(nxt.info, nan=nan, truncation=trunc)
+        return nxt.replace(obs=obs, reward=reward, done=jnp.maximum(terminated, trunc),
+                           metrics=metrics, info=info)
+
+
+def test_simulator_nans_never_reach_the_loss():
+    env = _BlowUpProbe()
+    cfg = dataclasses.replace(PROBE_CFG, total_env_steps=64 * 20 * 4 * 3, chunk_iterations=3,
+                              entropy_cost=0.5)  # a wide policy leaves the safe range often
+    trainer = ppo.make_train(cfg, env)
+    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    assert metrics["train/nan_resets"].sum() > 0
+    for k, v in metrics.items():
+        assert np.isfinite(np.asarray(v)).all(), k
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.params))
+    assert np.isfinite(np.asarray(state.rollout.env_state.obs)).all()
+
+
+def test_masks_are_kept_for_the_episode_and_redrawn_on_reset():
+    env = envs.make("probe-reach", episode_length=5)
+    cfg = dataclasses.replace(PROBE_CFG, num_envs=16, unroll_length=12, rollouts_per_iteration=1,
+                              num_minibatches=1, update_epochs=1)
+    trainer = ppo.make_train(cfg, env)
+    ts = trainer.init(jax.random.PRNGKey(0))
+    pool = (trainer._reset(jax.random.split(jax.random.PRNGKey(1), 16)),
+            trainer._draw_masks(jax.random.PRNGKey(2), 16))
+    rs, m = ts.rollout, []
+    step = jax.jit(lambda rs, k: trainer._env_step(ts.params, ts.normalizer, pool, rs, k))
+    for k in jax.random.split(jax.random.PRNGKey(3), 12):
+        rs, (tr, _, _) = step(rs, k)
+        m.append((np.asarray(tr.mask), np.asarray(tr.first)))
+    for t in range(1, 12):
+        mask, first = m[t]
+        same = (mask == m[t - 1][0]).all(-1)
+        assert np.all(same[~first])  # within an episode the mask never changes
+        if t == 5:  # first reset: every env starts a new episode with the pool's mask
+            np.testing.assert_array_equal(mask, np.asarray(pool[1]))

@@ -1,0 +1,76 @@
+"""train.py end to end: run directory contents, resume identical to an uninterrupted run."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import train
+from rme_jax import driver, ppo
+from rme_jax.encoder import EncoderConfig
+
+TINY_FLAGS = ["--num-envs", "8", "--unroll-length", "10", "--rollouts-per-iteration", "2",
+              "--num-minibatches", "2", "--update-epochs", "2", "--chunk-iterations", "2",
+              "--encoder.d-model", "16", "--encoder.num-heads", "2", "--encoder.hidden", "16",
+              "--policy-hidden", "16", "--value-hidden", "16", "--eval-envs", "4", "--quiet"]
+
+
+def test_cli_writes_a_complete_run_directory_and_resumes(tmp_path):
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
+    assert train.main(args + ["--max-chunks", "1"]) == 0
+    assert Checkpointed(run) == [2]
+    assert train.main(["--resume", run, "--quiet"]) == 0
+    assert Checkpointed(run) == [2, 4, 6]
+    for f in ("config.json", "metrics.jsonl", "metrics.csv", "curve.png"):
+        assert os.path.getsize(os.path.join(run, f)) > 0, f
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert "eval/return" in rows[-1] and np.isfinite(rows[-1]["eval/return"])
+    cfg = json.load(open(os.path.join(run, "config.json")))
+    assert cfg["env"] == "probe-reach" and cfg["algo_config"]["encoder"]["d_model"] == 16
+
+
+def Checkpointed(run):
+    from rme_jax.checkpoint import Checkpointer
+
+    return Checkpointer(os.path.join(run, "checkpoints")).steps()
+
+
+def test_cli_rejects_bad_input(tmp_path, capsys):
+    with pytest.raises(SystemExit, match="unknown environment 'walker-fly'.*walker-walk"):
+        train.main(["--env", "walker-fly"])
+    with pytest.raises(SystemExit, match="unknown algorithm"):
+        train.main(["--algo", "sac"])
+    with pytest.raises(SystemExit, match="unknown encoder 'transformer-xl'; valid: rme"):
+        train.main(["--env", "probe-reach", "--encoder", "transformer-xl", "--run-dir", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="not a run directory"):
+        train.main(["--resume", str(tmp_path)])
+    run = str(tmp_path / "r")
+    assert train.main(["--env", "probe-reach", "--run-dir", run, "--steps", "160", "--max-chunks", "1"] + TINY_FLAGS) == 0
+    with pytest.raises(SystemExit, match="cannot change"):
+        train.main(["--resume", run, "--encoder.d-model", "32"])
+
+
+def test_walker_run_resumed_equals_uninterrupted(tmp_path):
+    """A tiny MJX walker run: finite metrics, checkpoints, and resume == uninterrupted."""
+    cfg = ppo.Config(total_env_steps=4 * 5 * 2 * 2, num_envs=4, unroll_length=5,
+                     rollouts_per_iteration=2, num_minibatches=2, update_epochs=1,
+                     chunk_iterations=1, eval_envs=0,
+                     encoder=EncoderConfig(kind="rme", d_model=16, num_heads=2, ff_dim=16, hidden=(16,)),
+                     policy_hidden=(16,), value_hidden=(16,))
+    spec = driver.RunSpec(env="walker-walk", algo="ppo", algo_config=cfg)
+    a = driver.run(spec, str(tmp_path / "a"), progress=False)
+    b_dir = str(tmp_path / "b")
+    driver.run(spec, b_dir, max_chunks=1, progress=False)
+    b = driver.run(spec, b_dir, resume=True, progress=False)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    rows = [json.loads(line) for line in open(os.path.join(b_dir, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    for r in rows:
+        assert all(np.isfinite(v) for v in r.values() if isinstance(v, float)), r
+    assert Checkpointed(b_dir) == [1, 2]
