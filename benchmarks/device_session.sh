@@ -34,6 +34,9 @@ for item in "$@"; do
     brax)
       timeout "$limit" python3 benchmarks/brax_ppo_walker.py --steps ${BRAX_STEPS:-60000000} --evals 20 \
         --out "$OUT/brax_ppo.json" ;;
+    fidelity)
+      timeout "$limit" python3 benchmarks/solver_fidelity.py --episodes 1024 \
+        $( [ -d $RUNS/ppo/checkpoints ] && echo --run $RUNS/ppo ) --out "$OUT/solver_fidelity.json" ;;
     cassie-throughput)
       timeout "$limit" python3 benchmarks/cassie_throughput.py --out "$OUT/cassie_throughput.json" ;;
     *) echo "unknown step $step" ;;

@@ -49,12 +49,12 @@ TASKS = {
 }
 
 # Solver settings. "reference" keeps MuJoCo's defaults (Newton, 100 iterations, 50 line-search
-# iterations), as dm_control runs the walker; "fast" caps the solver for throughput. The fast
-# setting is the default only because benchmarks/solver_fidelity.py shows returns under identical
-# actions agree with the reference (see benchmarks/RESULTS.md).
+# iterations, implicit joint damping), as dm_control runs the walker; "fast" is MuJoCo
+# Playground's walker setting (2 iterations, 5 line-search iterations, no Euler damping).
+# benchmarks/solver_fidelity.py compares the returns of the two (benchmarks/RESULTS.md).
 PHYSICS_PRESETS = {
     "reference": PhysicsConfig(),
-    "fast": PhysicsConfig(iterations=4, ls_iterations=8),
+    "fast": PhysicsConfig(iterations=2, ls_iterations=5, eulerdamp=False),
 }
 
 

@@ -29,16 +29,29 @@ def _dm_obs(ts):
     return np.concatenate([np.ravel(ts.observation[k]) for k in ("orientations", "height", "velocity")])
 
 
+def _fns(env):
+    return {"reset": jax.jit(jax.vmap(env.reset)), "step": jax.jit(jax.vmap(env.step)),
+            "sense": jax.jit(jax.vmap(lambda d: (env.observe(env._sense(d)),
+                                                 env.reward_terms(env._sense(d)))))}
+
+
 @pytest.fixture(scope="module")
 def env():
-    return envs.make("walker-walk")
+    """MuJoCo's own solver settings, as dm_control runs the walker."""
+    return envs.make("walker-walk", physics=PHYSICS_PRESETS["reference"])
 
 
 @pytest.fixture(scope="module")
 def fns(env):
-    return {"reset": jax.jit(jax.vmap(env.reset)), "step": jax.jit(jax.vmap(env.step)),
-            "sense": jax.jit(jax.vmap(lambda d: (env.observe(env._sense(d)),
-                                                 env.reward_terms(env._sense(d)))))}
+    return _fns(env)
+
+
+@pytest.fixture(scope="module")
+def fast():
+    """The default (capped-solver) walker and its compiled functions."""
+    env = envs.make("walker-walk")
+    assert env.config.physics == PHYSICS_PRESETS["fast"]
+    return env, _fns(env)
 
 
 def _put_states(env, fns, qpos, qvel):
@@ -116,7 +129,10 @@ def test_trajectories_match_dm_control_from_identical_starts(env, fns):
         np.testing.assert_allclose(np.asarray(state.reward), [x.reward for x in ts], atol=1e-4)
 
 
-def test_return_statistics_match_dm_control(env, fns):
+@pytest.mark.parametrize("physics", ["reference", "fast"])
+def test_return_statistics_match_dm_control(request, physics):
+    env, fns = (request.getfixturevalue("env"), request.getfixturevalue("fns")) \
+        if physics == "reference" else request.getfixturevalue("fast")
     n, steps = 16, 200
     rng = np.random.RandomState(1)
     actions = rng.uniform(-1, 1, (steps, n, 6)).astype(np.float32)
@@ -149,7 +165,8 @@ def test_reset_distribution(env, fns):
     assert state.obs.shape == (B, LAYOUT.obs_size) == (B, env.observation_size)
 
 
-def test_step_runs_finite_and_limits_time(env, fns):
+def test_step_runs_finite_and_limits_time(fast):
+    env, fns = fast
     state = fns["reset"](jax.random.split(jax.random.PRNGKey(0), B))
     state = state.replace(info=dict(state.info, t=state.info["t"] + env.config.episode_length - 3))
     for t in range(3):
@@ -159,7 +176,8 @@ def test_step_runs_finite_and_limits_time(env, fns):
     np.testing.assert_array_equal(state.info["truncation"], np.ones(B))
 
 
-def test_simulator_nan_ends_the_episode_safely(env, fns):
+def test_simulator_nan_ends_the_episode_safely(fast):
+    env, fns = fast
     state = fns["reset"](jax.random.split(jax.random.PRNGKey(0), B))
     bad = state.pipeline_state.qvel.at[1, 4].set(jnp.nan)
     state = state.replace(pipeline_state=state.pipeline_state.replace(qvel=bad))

@@ -1,0 +1,302 @@
+"""Cassie: the authored MJCF against its figures, the env contract, the reward by hand, and the
+randomisation's purity.
+
+MJX Cassie takes about a minute per jitted function to compile on the 2-core CPU, so every MJX
+test shares two module-scope programs (a vmapped reset and a 40-step vmapped rollout of B = 4
+worlds); the reward, layout, model and randomisation tests compile nothing heavy. Tolerances:
+* stand: 1 s of zero actions (= the stand targets) from the home keyframe: the springs take the
+  load (the pelvis sinks ~2.5 cm), then the height varies by less than 2 cm and the pelvis stays
+  within 15 deg of upright (it pitches ~4 deg at once on the compliant hips, then starts to
+  fall). PD at fixed targets cannot balance Cassie for long (the CPU physics study in
+  docs/cassie.md measures the fall at ~2.7 s), so 1 s is the honest horizon;
+* loop closure: every connect constraint within 5 mm (the CPU study settles at 0.7 mm; float32
+  and the capped solver leave more room);
+* the feet carry the weight: summed normal force within 10 % of m*g.
+"""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs import cassie
+from envs.cassie import LAYOUT, RewardConfig, RewardInputs, reward_terms, swing_indicator
+
+B = 4
+STEPS = 40  # 1 s of policy steps
+FIGURES = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference", "cassie_figures.json")
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make("cassie")
+
+
+@pytest.fixture(scope="module")
+def rollout(env):
+    """B worlds reset, then STEPS zero-action policy steps: (first states, per-step outputs, last)."""
+    reset = jax.jit(jax.vmap(env.reset))
+    zeros = jnp.zeros((B, env.action_size))
+
+    @jax.jit
+    def run(states):
+        def body(s, _):
+            s = jax.vmap(env.step)(s, zeros)
+            d = s.pipeline_state
+            return s, dict(z=d.qpos[:, 2], up=jax.vmap(_up_z)(d.qpos[:, 3:7]), reward=s.reward,
+                           done=s.done, viol=jax.vmap(lambda x: _connect_violation(env, x))(d),
+                           load=jax.vmap(env.foot_forces)(d).sum(-1))
+        return jax.lax.scan(body, states, None, length=STEPS)
+
+    first = reset(jax.random.split(jax.random.PRNGKey(0), B))
+    last, trace = run(first)
+    return first, jax.tree.map(np.asarray, trace), last
+
+
+def _up_z(q):
+    return 1 - 2 * (q[1] ** 2 + q[2] ** 2)
+
+
+def _connect_violation(env, d):
+    m = env.mjx_model
+    p1 = d.xpos[m.eq_obj1id] + jnp.einsum("nij,nj->ni", d.xmat[m.eq_obj1id], m.eq_data[:, 0:3])
+    p2 = d.xpos[m.eq_obj2id] + jnp.einsum("nij,nj->ni", d.xmat[m.eq_obj2id], m.eq_data[:, 3:6])
+    return jnp.linalg.norm(p1 - p2, axis=-1).max()
+
+
+# --- the MJCF against the figures (CPU MuJoCo, no compile) -----------------------------------
+def test_model_matches_figures():
+    fig = json.load(open(FIGURES))
+    m = mujoco.MjModel.from_xml_path(os.path.join(envs.base.XML_DIR, "cassie.xml"))
+    assert (m.nq, m.nv, m.nu) == (fig["nq"], fig["nv"], fig["nu"])
+    assert m.body_mass.sum() == pytest.approx(fig["total_mass_kg"], abs=1e-3)
+    for b in fig["bodies"]:
+        i = m.body(b["name"]).id
+        np.testing.assert_allclose(m.body_pos[i], b["pos_in_parent"], atol=1e-6)
+        q = np.asarray(b["quat_in_parent_wxyz"]) / np.linalg.norm(b["quat_in_parent_wxyz"])
+        assert min(np.abs(m.body_quat[i] - q).max(), np.abs(m.body_quat[i] + q).max()) < 1e-5, b["name"]
+        assert m.body_mass[i] == pytest.approx(b["mass_kg"])
+        np.testing.assert_allclose(m.body_ipos[i], b["com_in_body"], atol=1e-6)
+        np.testing.assert_allclose(m.body_inertia[i], b["principal_inertia"], atol=1e-6)
+        for j in b["joints"]:
+            if j["type"] == "free":
+                continue
+            jj = m.joint(j["name"])
+            assert (jj.qposadr[0], jj.dofadr[0]) == (j["qpos_index"], j["qvel_index"])
+            dof = jj.dofadr[0]
+            assert m.dof_damping[dof] == pytest.approx(j["damping"])
+            assert m.dof_armature[dof] == pytest.approx(j["armature"])
+            assert m.jnt_stiffness[jj.id] == pytest.approx(j["stiffness"])
+            assert bool(m.jnt_limited[jj.id]) == j["limited"]
+            if j["limited"]:
+                np.testing.assert_allclose(m.jnt_range[jj.id], j["range_rad"], atol=1e-6)
+            if j["qpos0_rad"] is not None:
+                assert m.qpos0[jj.qposadr[0]] == pytest.approx(j["qpos0_rad"], abs=1e-7)
+    for a in fig["actuators"]:
+        i = m.actuator(a["name"]).id
+        assert m.actuator_trnid[i, 0] == m.joint(a["joint"]).id
+        assert m.actuator_gear[i, 0] == a["gear"]
+        np.testing.assert_allclose(m.actuator_ctrlrange[i], a["motor_torque_limit_Nm"])
+        assert m.actuator_gear[i, 0] * m.actuator_ctrlrange[i, 1] == pytest.approx(a["joint_torque_limit_Nm"])
+    assert m.neq == len(fig["loop_closures"]) == 4
+    for lc in fig["loop_closures"]:
+        i = [k for k in range(m.neq) if m.eq_obj1id[k] == m.body(lc["body1"]).id][0]
+        assert m.eq_type[i] == mujoco.mjtEq.mjEQ_CONNECT and m.eq_obj2id[i] == m.body(lc["body2"]).id
+        np.testing.assert_allclose(m.eq_data[i, 0:3], lc["anchor_in_body1"])
+    # contacts: only the two explicit foot-floor pairs
+    assert (m.geom_contype == 0).all() and (m.geom_conaffinity == 0).all()
+    pairs = {tuple(sorted(m.geom(g).name for g in p)) for p in zip(m.pair_geom1, m.pair_geom2)}
+    assert pairs == {("floor", "left-foot"), ("floor", "right-foot")}
+
+
+def test_loops_close_at_the_model_configuration():
+    m = mujoco.MjModel.from_xml_path(os.path.join(envs.base.XML_DIR, "cassie.xml"))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    assert np.abs(d.efc_pos[d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY]).max() < 1e-9
+
+
+# --- registry and layout (no compile) --------------------------------------------------------
+def test_registry_builds_cassie_with_the_paper_layout(env):
+    assert isinstance(env, cassie.Cassie) and envs.layout("cassie") is LAYOUT
+    assert env.observation_size == LAYOUT.obs_size == 39 and env.action_size == 10
+    assert LAYOUT.droppable_names == ("left_shin", "left_tarsus", "right_shin", "right_tarsus")
+    assert LAYOUT.num_modalities == 5 and env.dt == pytest.approx(0.025) and env.n_substeps == 10
+    assert set(LAYOUT.sensor("left_shin").indices) == {27, 31}
+    assert cassie.make_layout(("vx", "vy", "yaw_rate")).obs_size == 40
+    assert cassie.make_layout(("vx",)).obs_size == 38
+    with pytest.raises(ValueError):
+        envs.make("cassie", commands=("vx", "spin"))
+    assert envs.default_config("cassie").episode_length == 400
+
+
+# --- the env under MJX (two shared compiles) -------------------------------------------------
+def test_reset_shapes_and_observation(env, rollout):
+    first, _, _ = rollout
+    obs, info, data = np.asarray(first.obs), first.info, first.pipeline_state
+    assert obs.shape == (B, 39) and np.isfinite(obs).all()
+    np.testing.assert_allclose(np.linalg.norm(obs[:, 0:4], axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(obs[:, 0:4], [[1, 0, 0, 0]] * B, atol=1e-3)  # level, yaw removed
+    qpos = np.asarray(data.qpos)
+    np.testing.assert_allclose(obs[:, 7:17], qpos[:, env.motor_qadr], atol=1e-6)  # no bias: nominal
+    np.testing.assert_allclose(obs[:, 27:31], qpos[:, env.encoder_qadr], atol=1e-6)
+    phase = np.asarray(info["phase"])
+    np.testing.assert_allclose(obs[:, 35:37], np.c_[np.sin(2 * np.pi * phase), np.cos(2 * np.pi * phase)],
+                               atol=1e-5)
+    np.testing.assert_allclose(obs[:, 37:39], np.asarray(info["command"])[:, [0, 2]])
+
+
+def test_stands_under_pd_for_one_second(env, rollout):
+    first, trace, last = rollout
+    z0, z = float(env.home_qpos[2]), trace["z"]
+    assert (z < z0 + 0.005).all() and (z > z0 - 0.04).all()
+    assert (z[10:].max(0) - z[10:].min(0)).max() < 0.02  # after the first 0.25 s
+    assert trace["up"].min() > np.cos(np.radians(15))
+    assert trace["done"].max() == 0.0
+    assert trace["viol"].max() < 5e-3
+    weight = env.mj_model.body_subtreemass[1] * 9.81
+    np.testing.assert_allclose(trace["load"][-10:], weight, rtol=0.1)
+    assert ((trace["reward"] >= 0) & (trace["reward"] <= 1)).all()
+    for k in ("reward/frc_left", "reward/vx", "reward/torque", "vel_x"):
+        assert k in last.metrics and np.isfinite(np.asarray(last.metrics[k])).all()
+    assert (np.asarray(last.info["steps"]) == STEPS).all()
+
+
+def test_foot_forces_equal_mjx_contact_forces(env, rollout):
+    from mujoco.mjx._src import support
+
+    d = jax.tree.map(lambda x: x[0], rollout[2].pipeline_state)
+    per_contact = np.array([float(support.contact_force(env.mjx_model, d, i)[0]) for i in range(4)])
+    geoms = np.asarray(d._impl.contact.geom)
+    feet = [env.mj_model.geom("left-foot").id, env.mj_model.geom("right-foot").id]
+    assert (geoms[:2] == [0, feet[0]]).all() and (geoms[2:] == [0, feet[1]]).all()
+    np.testing.assert_allclose(np.asarray(env.foot_forces(d)), [per_contact[:2].sum(), per_contact[2:].sum()],
+                               rtol=1e-5)
+
+
+# --- reward on hand-built inputs (no MJX) ------------------------------------------------------
+def _inputs(**kw):
+    base = dict(phase=0.2, foot_force=jnp.array([0.0, 300.0]), foot_speed=jnp.array([1.0, 0.0]),
+                vel_heading=jnp.array([0.25, 0.0]), yaw_rate=0.0, command=jnp.array([0.25, 0.0, 0.0]),
+                up_z=1.0, action=jnp.zeros(10), prev_action=jnp.zeros(10), torque_ratio=jnp.zeros(10))
+    base.update(kw)
+    return RewardInputs(**{k: jnp.asarray(v, jnp.float32) for k, v in base.items()})
+
+
+def test_swing_indicator_by_hand():
+    # swing is [0, 0.4) of the cycle, boundaries blurred by N(0, 0.03):
+    # mid-swing 0.2 -> Phi(0.2/0.03) - Phi(-0.2/0.03) = 1 - 2.6e-11; mid-stance 0.7 -> ~0;
+    # on a boundary (0.0 or 0.4) -> Phi(0) - Phi(-0.4/0.03) = 0.5
+    s = np.asarray(swing_indicator(jnp.array([0.2, 0.7, 0.0, 0.4, 0.999]), 0.4, 0.03))
+    np.testing.assert_allclose(s[:4], [1.0, 0.0, 0.5, 0.5], atol=1e-6)
+    # 0.001 cycles before the swing starts: Phi(-0.001/0.03) = 0.4867 (wrapping around the cycle)
+    assert s[4] == pytest.approx(0.4867, abs=1e-3)
+
+
+def test_reward_terms_on_a_hand_built_walking_state():
+    cfg = RewardConfig()
+    # left mid-swing (phase 0.2), right mid-stance (0.7); left unloaded and moving 1 m/s, right
+    # carrying 300 N and still; pelvis at the commanded 0.25 m/s, level; no action change or torque.
+    t = {k: float(v) for k, v in reward_terms(_inputs(), cfg).items()}
+    assert t["frc_left"] == pytest.approx(1.0, abs=1e-6)  # exp(-0) in swing
+    assert t["frc_right"] == pytest.approx(1 - np.exp(-9.0), abs=1e-6)  # (300/100)^2 = 9
+    assert t["spd_left"] == pytest.approx(1 - np.exp(-16.0), abs=1e-6)  # (1/0.25)^2 = 16
+    assert t["spd_right"] == pytest.approx(1.0, abs=1e-6)
+    for k in ("vx", "vy", "yaw_rate", "orientation", "action_rate", "torque"):
+        assert t[k] == pytest.approx(1.0, abs=1e-6)
+    assert t["reward"] == pytest.approx(sum(w * t[k] for w, k in zip(cfg.weights, cassie.TERMS)), abs=1e-6)
+    assert t["reward"] == pytest.approx(1.0, abs=1e-3)
+
+    # the same legs swapped: force in swing and speed in stance are what the gait punishes
+    bad = {k: float(v) for k, v in reward_terms(
+        _inputs(foot_force=jnp.array([300.0, 0.0]), foot_speed=jnp.array([0.0, 1.0])), cfg).items()}
+    assert bad["frc_left"] == pytest.approx(np.exp(-9.0), abs=1e-6)
+    assert bad["frc_right"] == pytest.approx(0.0, abs=1e-6)
+    assert bad["spd_left"] == pytest.approx(0.0, abs=1e-6)
+    assert bad["spd_right"] == pytest.approx(np.exp(-16.0), abs=1e-6)
+
+    # tracking and posture, each at one scale of error: exp(-1)
+    one = {k: float(v) for k, v in reward_terms(_inputs(
+        vel_heading=jnp.array([0.5, -0.25]), yaw_rate=0.25, up_z=1 - cfg.tilt_scale,
+        action=jnp.full(10, np.sqrt(cfg.action_rate_scale)),
+        torque_ratio=jnp.full(10, np.sqrt(cfg.torque_scale))), cfg).items()}
+    for k in ("vx", "vy", "yaw_rate", "orientation", "action_rate", "torque"):
+        assert one[k] == pytest.approx(np.exp(-1.0), rel=1e-5), k
+
+
+def test_reward_terms_stay_in_unit_interval():
+    key = jax.random.PRNGKey(3)
+    ks = jax.random.split(key, 8)
+    n = 256
+    x = RewardInputs(
+        phase=jax.random.uniform(ks[0], (n,)),
+        foot_force=jax.random.uniform(ks[1], (n, 2), maxval=2000.0),
+        foot_speed=jax.random.uniform(ks[2], (n, 2), maxval=5.0),
+        vel_heading=jax.random.normal(ks[3], (n, 2)), yaw_rate=jax.random.normal(ks[4], (n,)),
+        command=jax.random.normal(ks[5], (n, 3)),
+        up_z=jax.random.uniform(ks[6], (n,), minval=-1.0, maxval=1.0),
+        action=jax.random.uniform(ks[7], (n, 10), minval=-1, maxval=1), prev_action=jnp.zeros((n, 10)),
+        torque_ratio=jax.random.uniform(ks[0], (n, 10), minval=-1, maxval=1))
+    terms = jax.vmap(lambda i: reward_terms(i, RewardConfig()))(x)
+    for k, v in terms.items():
+        v = np.asarray(v)
+        assert ((v >= 0) & (v <= 1)).all(), k
+    with pytest.raises(ValueError):
+        RewardConfig(weights=(0.5,) * 10)
+
+
+# --- randomisation (no MJX step) -------------------------------------------------------------
+def test_randomize_is_a_pure_function_of_the_key(env):
+    m = env.mjx_model
+    rnd = jax.jit(cassie.randomize)
+    a, b, c = rnd(m, jax.random.PRNGKey(1)), rnd(m, jax.random.PRNGKey(1)), rnd(m, jax.random.PRNGKey(2))
+    fields = ("body_mass", "body_inertia", "dof_damping", "pair_friction")
+    for f in fields:
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+        assert not np.allclose(np.asarray(getattr(a, f)), np.asarray(getattr(c, f))), f
+    scale = np.asarray(a.body_mass[1:]) / env.mj_model.body_mass[1:]
+    assert (scale >= 0.8 - 1e-6).all() and (scale <= 1.2 + 1e-6).all()
+    np.testing.assert_allclose(np.asarray(a.dof_damping[:6]), 0.0)  # the free joint stays undamped
+    models, in_axes = cassie.randomized_models(m, jax.random.split(jax.random.PRNGKey(0), 3))
+    assert models.body_mass.shape == (3, m.nbody) and jax.tree.leaves(in_axes) == [0, 0, 0, 0]
+    total = jax.vmap(lambda mm: mm.body_mass.sum(), in_axes=(in_axes,))(models)
+    np.testing.assert_allclose(np.asarray(total), np.asarray(models.body_mass).sum(-1), rtol=1e-6)
+
+
+def test_stage_overrides_and_push_schedule():
+    assert cassie.stage_overrides(2) == dict(randomize=True, push_force=30.0)
+    env2 = envs.make("cassie", **cassie.stage_overrides(2), push_prob=1.0)
+    info = dict(push_left=jnp.zeros((), jnp.int32), push_force=jnp.zeros(3), pushes=jnp.ones(()))
+    forces, lefts = [], []
+    for t in range(10):  # a push of 0.2 s = 8 policy steps, then a new one starts
+        f, left = env2._push(info, jax.random.PRNGKey(t), jax.random.PRNGKey(100 + t))
+        forces.append(float(jnp.linalg.norm(f)))
+        lefts.append(int(left))
+        info = dict(info, push_left=left, push_force=jnp.where(left > 0, f, 0.0))
+    np.testing.assert_allclose(forces, 30.0, rtol=1e-5)
+    assert lefts == [7, 6, 5, 4, 3, 2, 1, 0, 7, 6]
+
+
+# --- commandability (one compile) --------------------------------------------------------------
+def test_commandability_runs_vmapped_over_masks(env):
+    from envs.cassie_eval import make_commandability
+
+    def zero_policy(params, obs, mask, carry, reset, key):
+        assert obs.shape == (1, env.observation_size) and mask.shape == (1, LAYOUT.num_droppable)
+        return jnp.zeros((1, env.action_size)) + params, carry
+
+    run = make_commandability(env, zero_policy, "forward", max_seconds=0.5)
+    masks = jnp.array([[1.0, 1.0, 1.0, 1.0], [0.0, 0.0, 0.0, 0.0]])
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    out = jax.jit(jax.vmap(run, in_axes=(None, 0, 0)))(jnp.zeros(()), masks, keys)
+    out = {k: np.asarray(v) for k, v in out.items()}
+    assert out["time_s"].shape == (2,)
+    # standing still for 0.5 s: no fall, nowhere near 2.43 m, so not completed
+    np.testing.assert_allclose(out["time_s"], 0.5)
+    assert not out["success"].any() and not out["fell"].any() and not out["completed"].any()
+    assert (np.abs(out["progress"]) < 0.1).all() and (out["max_drift_m"] < 0.05).all()
