@@ -38,7 +38,7 @@ for item in "$@"; do
       timeout "$limit" python3 benchmarks/solver_fidelity.py --episodes 1024 \
         $( [ -d $RUNS/ppo/checkpoints ] && echo --run $RUNS/ppo ) --out "$OUT/solver_fidelity.json" ;;
     cassie-throughput)
-      timeout "$limit" python3 benchmarks/cassie_throughput.py --out "$OUT/cassie_throughput.json" ;;
+      timeout "$limit" python3 benchmarks/cassie_throughput.py --worlds 1024 4096 8192 --steps 200 --out "$OUT/cassie_throughput.json" ;;
     *) echo "unknown step $step" ;;
   esac
   echo "=== $step rc=$? $(date +%T)"
