@@ -48,6 +48,8 @@ def _base_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop after this much wall-clock time, at a chunk boundary (resumable)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--devices", type=int, default=1,
+                   help="shard the env batch over this many local devices (0: all)")
     return p
 
 
@@ -99,6 +101,7 @@ def main(argv=None) -> int:
     try:
         driver.run(spec, run_dir, resume=bool(args.resume), resume_step=args.resume_step,
                    max_chunks=args.max_chunks, progress=not args.quiet,
+                   devices=None if args.devices == 0 else args.devices,
                    max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
     except KeyboardInterrupt:
         return 130

@@ -24,6 +24,7 @@ import envs as envs_lib
 from rme_jax import config as config_lib
 from rme_jax.checkpoint import CheckpointError, Checkpointer
 from rme_jax.evaluation import make_evaluator
+from rme_jax import sharding
 from rme_jax.runlog import MetricsLog, read_json, write_json_atomic
 from rme_jax.sensors import UnknownNameError
 
@@ -108,13 +109,15 @@ class TrainingDiverged(RuntimeError):
 
 def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | None = None,
         max_chunks: int | None = None, max_seconds: float | None = None, progress: bool = True,
-        log=print) -> Any:
+        devices: int | None = 1, log=print) -> Any:
     """Train (or resume) the run in ``run_dir``; returns the final stacked training state.
 
     ``max_chunks`` / ``max_seconds`` stop after that many chunks / that much wall-clock time
     (the run stays resumable), as an interruption would. Ctrl-C saves the last completed chunk
     before exiting. Metrics' ``time_s`` is wall-clock time of the run (compilation, evaluation
-    and checkpointing included), summed over resumed sessions.
+    and checkpointing included), summed over resumed sessions. ``devices`` > 1 (None: all local
+    devices) shards the env batch over that many devices (rme_jax.sharding); the result is the
+    single-device result up to floating-point reassociation.
     """
     start = time.time()
     cfg = spec.algo_config
@@ -123,12 +126,20 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     metrics_log = MetricsLog(run_dir)
     meta_base = checkpoint_meta(spec)
     keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
-    init = jax.jit(jax.vmap(trainer.init))
+    mesh = sharding.make_mesh(devices)
+    shardings = None
+    if mesh is not None:
+        trainer.use_mesh(mesh)
+        shardings = sharding.state_shardings(jax.eval_shape(jax.vmap(trainer.init), keys), mesh,
+                                             trainer.shard_axes)
+    init = jax.jit(jax.vmap(trainer.init), out_shardings=shardings)
 
     if resume:
         like = jax.eval_shape(init, keys)
         state, meta = ckpt.restore(like, resume_step,
                                    expect={k: meta_base[k] for k in ("env", "algo", "num_seeds")})
+        if shardings is not None:
+            state = jax.device_put(state, shardings)
         prior = float(meta.get("elapsed_s", 0.0))
         iteration = int(meta["iteration"])
         metrics_log.truncate_after(iteration)
@@ -151,7 +162,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             n = min(cfg.chunk_iterations, total - iteration)
             if n not in chunk_fns:
                 chunk_fns[n] = jax.jit(jax.vmap(functools.partial(trainer.run_chunk, num_iterations=n)),
-                                       donate_argnums=0)
+                                       donate_argnums=0,
+                                       out_shardings=None if shardings is None else (shardings, None))
             new_state, metrics = chunk_fns[n](state)
             metrics = jax.device_get(metrics)
             if not all(np.isfinite(v).all() for k, v in metrics.items() if k.startswith("loss/")):
@@ -205,7 +217,8 @@ def _write_summary(run_dir, rows, iteration, steps_per_it, elapsed_s) -> None:
 def _strong_types(state):
     """Drop weak types (e.g. a normaliser's python-float field), as a restored checkpoint does,
     so a fresh and a resumed run compile the very same program (and hit XLA's cache)."""
-    return jax.tree.map(lambda x: jnp.asarray(x, dtype=x.dtype), state)
+    return jax.tree.map(lambda x: x.astype(x.dtype) if not x.weak_type else
+                        jax.device_put(np.asarray(x), x.sharding), state)
 
 
 def _make_eval(env, trainer):

@@ -28,6 +28,7 @@ from brax.training.acme import running_statistics, specs
 from flax import struct
 
 from rme_jax import masks as masks_lib
+from rme_jax import sharding
 from rme_jax.config import field
 from rme_jax.encoder import EncoderConfig
 from rme_jax.networks import Actor, Critic, gaussian_entropy, gaussian_log_prob
@@ -179,6 +180,8 @@ class PPOAgent:
 
 
 class PPOTrainer:
+    shard_axes = {"rollout": 0}  # env-batched fields of TrainState (see rme_jax.sharding)
+
     def __init__(self, cfg: Config, env):
         self.cfg, self.env = cfg, env
         self.layout = env.layout
@@ -192,6 +195,12 @@ class PPOTrainer:
         self.num_iterations = cfg.num_iterations
         self._reset = jax.vmap(env.reset)
         self._step = jax.vmap(env.step)
+        self.mesh = None
+
+    def use_mesh(self, mesh) -> None:
+        """Shard the env batch over ``mesh`` (None: one device); see rme_jax.sharding."""
+        sharding.check_divisible(self.cfg.num_envs, mesh)
+        self.mesh = mesh
 
     # --- helpers -----------------------------------------------------------------------------
     def _normalize(self, normalizer, obs):
@@ -271,8 +280,10 @@ class PPOTrainer:
         the unroll's start (for recurrent policies)."""
         cfg = self.cfg
         k_reset, k_mask, k_steps = jax.random.split(key, 3)
-        pool = (self._reset(jax.random.split(k_reset, cfg.num_envs)),
-                self._draw_masks(k_mask, cfg.num_envs))
+        pool = sharding.constrain_envs(
+            (self._reset(jax.random.split(k_reset, cfg.num_envs)),
+             self._draw_masks(k_mask, cfg.num_envs)), self.mesh)
+        rs = sharding.constrain_envs(rs, self.mesh)
         carry0 = rs.carry
         step = functools.partial(self._env_step, params, normalizer, pool)
         rs, (tr, finished, step_metrics) = jax.lax.scan(
