@@ -4,14 +4,16 @@
 #   bash benchmarks/device_session.sh STEP[:SECONDS] ...
 # Steps: throughput, encoder, ppo, ppo-mlp, brax, cassie-throughput, tdmpc2, sweep
 set -u
-OUT=${OUT:-/tmp/out}
-mkdir -p "$OUT"
+FINAL=${OUT:-/tmp/out}
+OUT=/tmp/stage   # everything is staged here and returned as one archive (the tool returns <= 8 files)
+mkdir -p "$OUT" "$FINAL"
+trap 'tar czf "$FINAL/results.tgz" -C "$OUT" . && ls -la "$OUT"' EXIT
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 RUNS=/tmp/runs
 copy_run() {  # copy_run NAME RUN_DIR
-  for f in summary.json metrics.jsonl curve.png; do
+  for f in summary.json metrics.jsonl curve.png config.json; do
     [ -f "$2/$f" ] && cp "$2/$f" "$OUT/$1_$f"
   done
 }
@@ -21,15 +23,18 @@ for item in "$@"; do
   case $step in
     throughput)
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 1024,4096,8192 \
-        --physics fast,reference --out "$OUT/env_throughput.json" ;;
+        --physics fast --out "$OUT/env_throughput.json"
+      timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 8192 \
+        --physics reference --out "$OUT/env_throughput_reference.json" ;;
     encoder)
       timeout "$limit" python3 benchmarks/encoder_bench.py --batch 4096 --ppo-envs 2048 --ppo-reps 3 \
         --out "$OUT/encoder.json" ;;
-    ppo|ppo-mlp|ppo-8192)
-      extra=""; [ "$step" = ppo-mlp ] && extra="--encoder mlp --no-dropout"
-      [ "$step" = ppo-8192 ] && extra="--num-envs 8192 --rollouts-per-iteration 4"
+    ppo|ppo-*)
+      # ppo-NAME takes its extra train.py flags from the variable PPO_NAME (upper case)
+      var=PPO_$(echo "${step#ppo-}" | tr 'a-z-' 'A-Z_'); [ "$step" = ppo ] && var=PPO_FLAGS
+      echo "flags: ${!var:-}"
       timeout "$limit" python3 train.py --env walker-walk --algo ppo --preset default --quiet \
-        --max-minutes $(( (limit - 20) / 60 )) --run-dir $RUNS/$step $extra ${PPO_FLAGS:-}
+        --max-minutes $(awk "BEGIN{print ($limit - 25) / 60}") --run-dir $RUNS/$step ${!var:-}
       copy_run "$step" $RUNS/$step ;;
     brax)
       timeout "$limit" python3 benchmarks/brax_ppo_walker.py --steps ${BRAX_STEPS:-60000000} --evals 20 \
@@ -43,4 +48,3 @@ for item in "$@"; do
   esac
   echo "=== $step rc=$? $(date +%T)"
 done
-ls -la "$OUT"

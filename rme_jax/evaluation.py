@@ -164,10 +164,11 @@ def failure_grid(named_masks: Sequence[tuple[str, np.ndarray]],
 
 
 # --- summaries ---------------------------------------------------------------------------------
-def summarize(names, returns) -> dict[str, Any]:
+def summarize(names, returns, single: Sequence[str] | None = None) -> dict[str, Any]:
     """Paper-style summary of single-failure returns [F, ...] (entry 0 may be 'none').
 
-    Keys: per_failure (mean return), per_failure_std, and over the failures other than 'none':
+    Keys: per_failure (mean return), per_failure_std, and over the failures in ``single``
+    (default: every name but 'none'; pass ``layout.droppable_names`` to leave combinations out):
     min / min_sensor, max / max_sensor, mean; no_failure and retention (mean / no_failure)
     where 'none' is present.
     """
@@ -175,7 +176,8 @@ def summarize(names, returns) -> dict[str, Any]:
     per = {n: float(np.mean(r)) for n, r in zip(names, returns)}
     out: dict[str, Any] = {"per_failure": per,
                            "per_failure_std": {n: float(np.std(r)) for n, r in zip(names, returns)}}
-    failed = {n: v for n, v in per.items() if n != "none"}
+    failed = {n: v for n, v in per.items()
+              if n != "none" and (single is None or n in set(single))}
     if failed:
         lo = min(failed, key=failed.get)
         hi = max(failed, key=failed.get)
