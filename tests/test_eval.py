@@ -1,0 +1,221 @@
+"""Failure evaluation: eval.py end to end on a tiny probe run, the sweep API, schedules, noise,
+clear errors, the commandability adapter and the benchmark tables (all on probe-reach, CPU)."""
+
+import dataclasses
+import json
+import os
+import shutil
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import eval as eval_cli
+import envs
+from rme_jax import driver, evaluation, ppo
+from rme_jax import failure_eval as fe
+from rme_jax.checkpoint import CheckpointError
+from rme_jax.encoder import EncoderConfig
+from rme_jax.masks import failure_mask, single_failure_masks
+from rme_jax.sensors import UnknownNameError
+
+TINY = ppo.Config(
+    total_env_steps=16 * 10 * 2 * 20, num_envs=16, unroll_length=10, rollouts_per_iteration=2,
+    num_minibatches=2, update_epochs=2, chunk_iterations=10, reward_scaling=1.0, discount=0.9,
+    learning_rate=3e-3, entropy_cost=1e-3, eval_envs=0,
+    encoder=EncoderConfig(kind="rme", d_model=16, num_heads=2, ff_dim=16, hidden=(16,)),
+    policy_hidden=(16,), value_hidden=(32,))
+EPISODES, SEEDS = 8, 2
+
+
+@pytest.fixture(scope="module")
+def probe_run(tmp_path_factory):
+    run_dir = str(tmp_path_factory.mktemp("eval") / "run")
+    driver.run(driver.RunSpec(env="probe-reach", algo="ppo", algo_config=TINY), run_dir, progress=False)
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def loaded(probe_run):
+    run = fe.load_run(probe_run)
+    evaluate = evaluation.make_evaluator(run.env, run.agent, EPISODES)
+    return run, evaluate, jax.jit(evaluate)
+
+
+def test_eval_cli_writes_its_files_and_agrees_with_make_evaluator(probe_run, loaded, capsys):
+    run, _, evaluate = loaded
+    assert eval_cli.main(["--run", probe_run, "--fail", "none;each;position,target",
+                          "--episodes", str(EPISODES), "--seeds", str(SEEDS)]) == 0
+    printed = capsys.readouterr().out
+    assert "| position_copy |" in printed and "single failures: min" in printed
+    tag = "none_each_position+target"
+    for ext in ("json", "md", "png"):
+        assert os.path.getsize(os.path.join(probe_run, f"eval_{tag}.{ext}")) > 0
+    data = json.load(open(os.path.join(probe_run, f"eval_{tag}.json")))
+    assert data["names"] == ["none", "target", "position", "position_copy", "position,target"]
+    returns = np.asarray(data["returns"])
+    assert returns.shape == (5, SEEDS, EPISODES)
+    keys = jax.random.split(jax.random.PRNGKey(0), SEEDS)
+    params = run.policy(0)
+    for f, name in enumerate(data["names"]):
+        mask = jnp.asarray(failure_mask(run.env.layout, name))
+        for s in range(SEEDS):
+            direct = np.asarray(evaluate(params, mask, keys[s])["return"])
+            np.testing.assert_allclose(returns[f, s], direct, rtol=1e-5, atol=1e-5)
+        row = data["rows"][f]
+        assert row["failure"] == name
+        assert row["return_mean"] == pytest.approx(returns[f].mean(), rel=1e-5)
+        assert row["fall_rate"] == 0.0  # probe episodes only end at the time limit
+    # The paper's min / max / mean is over single-sensor failures, not the combination.
+    singles = {n: returns[i].mean() for i, n in enumerate(data["names"]) if n in run.env.layout.droppable_names}
+    assert data["summary"]["mean"] == pytest.approx(np.mean(list(singles.values())), rel=1e-5)
+    assert data["summary"]["min_sensor"] == min(singles, key=singles.get)
+    assert "| position,target |" in open(os.path.join(probe_run, f"eval_{tag}.md")).read()
+
+
+def test_sweep_is_F_S_E_and_equals_evaluation_per_mask(loaded):
+    run, evaluate, evaluate_jit = loaded
+    names, masks = single_failure_masks(run.env.layout)
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    out = evaluation.sweep(evaluate, run.policy(0), jnp.asarray(masks), keys)
+    assert out["return"].shape == (len(names), 3, EPISODES)
+    assert out["fell"].shape == out["length"].shape == out["return"].shape
+    for f in range(len(names)):
+        for s in range(3):
+            one = evaluate_jit(run.policy(0), jnp.asarray(masks[f]), keys[s])
+            np.testing.assert_allclose(out["return"][f, s], one["return"], rtol=1e-5, atol=1e-5)
+    summary = evaluation.summarize(names, out["return"])
+    assert set(summary["per_failure"]) == set(names) and "retention" in summary
+
+
+def test_failure_schedule_fails_only_from_t_fail_on(loaded):
+    run, evaluate, _ = loaded
+    length = run.env.config.episode_length
+    target = jnp.asarray(failure_mask(run.env.layout, "target"))
+    none = jnp.ones_like(target)
+    labels, masks, t_fail, _ = evaluation.failure_grid(
+        [("none", none), ("target", target)], t_fails=[0, length // 2, length])
+    assert labels[3:] == ["target@t=0", f"target@t={length // 2}", f"target@t={length}"]
+    out = evaluation.make_sweep(evaluate)(run.policy(0), jnp.asarray(masks), jax.random.PRNGKey(5)[None], t_fail)
+    ret = np.asarray(out["return"])[:, 0]
+    np.testing.assert_allclose(ret[5], ret[0], rtol=1e-6)  # failing at the end = never failing
+    assert not np.allclose(ret[3], ret[0])  # failing from the start matters for this policy
+    np.testing.assert_array_equal(np.asarray(out["fail_step"])[4, 0], length // 2)
+    # Random onsets: one per episode in [0, length), reproducible from the key.
+    rnd = jax.jit(evaluate)(run.policy(0), target, jax.random.PRNGKey(5), evaluation.RANDOM_FAIL_STEP)
+    steps = np.asarray(rnd["fail_step"])
+    assert steps.min() >= 0 and steps.max() < length and len(set(steps.tolist())) > 1
+
+
+def test_noisy_sensors_change_returns_and_zero_noise_does_not(loaded):
+    run, _, _ = loaded
+    noisy = evaluation.make_evaluator(run.env, run.agent, EPISODES, mode="noisy")
+    dead = evaluation.make_evaluator(run.env, run.agent, EPISODES)
+    target = jnp.asarray(failure_mask(run.env.layout, "target"))
+    key = jax.random.PRNGKey(7)
+    clean = jax.jit(dead)(run.policy(0), jnp.ones_like(target), key)["return"]
+    quiet = jax.jit(noisy)(run.policy(0), target, key, 0, 0.0)["return"]
+    loud = jax.jit(noisy)(run.policy(0), target, key, 0, 1.0)["return"]
+    np.testing.assert_allclose(quiet, clean, rtol=1e-6)
+    assert not np.allclose(loud, clean, atol=1e-3)
+    # What the policy sees: noise only on the failed sensor, and a mask that says nothing.
+    obs = jnp.arange(6.0).reshape(2, 3)
+    seen, mask = evaluation.corrupt(obs, jnp.broadcast_to(target, (2, 3)), jnp.array([True, False]),
+                                    run.env.layout, "noisy", 0.5, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(mask, 1.0)
+    np.testing.assert_array_equal(seen[:, 1:], obs[:, 1:])
+    assert seen[0, 0] != obs[0, 0] and seen[1, 0] == obs[1, 0]  # episode 1 has not failed yet
+    seen, mask = evaluation.corrupt(obs, jnp.broadcast_to(target, (2, 3)), jnp.array([True, False]),
+                                    run.env.layout, "dead")
+    np.testing.assert_array_equal(seen[:, 0], [0.0, 3.0])
+    np.testing.assert_array_equal(mask[:, 0], [0.0, 1.0])
+
+
+def test_noisy_mid_episode_cli_tags_its_files(probe_run):
+    assert eval_cli.main(["--run", probe_run, "--fail", "target", "--episodes", "4", "--seeds", "1",
+                          "--mode", "noisy", "--noise-std", "0.5", "--fail-at-step", "random"]) == 0
+    data = json.load(open(os.path.join(probe_run, "eval_target_noisy0.5_trandom.json")))
+    assert data["settings"]["fail_at_step"] == "random" and data["settings"]["mode"] == "noisy"
+
+
+def test_clear_errors_for_another_env_network_or_sensor(probe_run, tmp_path):
+    with pytest.raises(CheckpointError, match="trained on 'probe-reach', not 'walker-walk'"):
+        fe.load_run(probe_run, env="walker-walk")
+    with pytest.raises(SystemExit, match="trained on 'probe-reach', not 'walker-walk'"):
+        eval_cli.main(["--run", probe_run, "--env", "walker-walk"])
+    with pytest.raises(SystemExit, match="unknown failable sensor 'left_shin'.*position_copy"):
+        eval_cli.main(["--run", probe_run, "--fail", "none;left_shin"])
+    with pytest.raises(UnknownNameError, match="target, position, position_copy"):
+        fe.parse_failures(envs.layout("probe-reach"), "each;knee")
+    other = str(tmp_path / "other")  # the same checkpoints, a config.json with a wider encoder
+    shutil.copytree(probe_run, other)
+    cfg = json.load(open(os.path.join(other, "config.json")))
+    cfg["algo_config"]["encoder"]["d_model"] = 32
+    json.dump(cfg, open(os.path.join(other, "config.json"), "w"))
+    with pytest.raises(CheckpointError, match="encoder.d_model: checkpoint 16, config.json 32"):
+        fe.load_run(other)
+    cfg["env"] = "walker-walk"  # checkpoints of one env under a config of another
+    cfg["algo_config"]["encoder"]["d_model"] = 16
+    json.dump(cfg, open(os.path.join(other, "config.json"), "w"))
+    with pytest.raises(CheckpointError, match="env='probe-reach'"):
+        fe.load_run(other)
+
+
+def test_video_is_skipped_with_a_reason_where_nothing_renders(probe_run, capsys):
+    assert eval_cli.main(["--run", probe_run, "--fail", "target", "--episodes", "2", "--seeds", "1",
+                          "--video", os.path.join(probe_run, "v.mp4")]) == 0
+    assert "video skipped: probe-reach has no MuJoCo model" in capsys.readouterr().err
+
+
+def test_commandability_adapter_vmaps_the_cassie_tests(loaded, monkeypatch):
+    """envs/cassie_eval.py's contract, stubbed on the probe: time to reach 0.5 along +x."""
+    run, _, _ = loaded
+
+    def make_commandability(env, act_fn, test, max_seconds=None, init_carry=None):
+        def trial(params, mask, key):
+            state = env.reset(key)
+
+            def body(c, t):
+                st, carry, done_t = c
+                action, carry = act_fn(params, st.obs[None], mask[None], carry, (t == 0)[None], key)
+                st = env.step(st, action[0])
+                hit = (st.info["x"] > 0.5) & ~jnp.isfinite(done_t)
+                return (st, carry, jnp.where(hit, t + 1.0, done_t)), None
+
+            (_, _, done_t), _ = jax.lax.scan(body, (state, init_carry(params), jnp.inf), jnp.arange(20))
+            ok = jnp.isfinite(done_t)
+            return dict(time_s=jnp.where(ok, done_t, 20.0), success=ok, fell=jnp.zeros((), bool))
+
+        return trial
+
+    fake = type(sys)("envs.cassie_eval")
+    fake.make_commandability, fake.TESTS = make_commandability, {"forward": None}
+    monkeypatch.setitem(sys.modules, "envs.cassie_eval", fake)
+    monkeypatch.setattr(envs, "cassie_eval", fake, raising=False)
+    cassie_like = dataclasses.replace(run, spec=dataclasses.replace(run.spec, env="cassie"))
+    failures = fe.parse_failures(run.env.layout, "none;target")
+    res, note = fe.commandability(cassie_like, failures, fe.EvalSettings(seeds=4))
+    assert note == "ok" and set(res["forward"]) == {"none", "target"}
+    for c in res["forward"].values():
+        assert c["trials"] == 4 and 0.0 <= c["success_rate"] <= 1.0
+        assert c["time_mean"] is None or 0 < c["time_mean"] <= 20
+    table = fe.commandability_table(res)
+    assert "forward (s)" in table and "| target |" in table
+    assert fe.commandability(run, failures, fe.EvalSettings())[0] is None  # not cassie
+
+
+def test_failure_tables_script_on_a_tiny_run(probe_run, tmp_path):
+    from benchmarks import failure_tables
+
+    out = str(tmp_path / "tables")
+    assert failure_tables.main(["--out", out, "--episodes", "4", "--seeds", "2",
+                                "--entry", f"RME={probe_run}",
+                                "--entry", f"Imputed={probe_run},impute=mlp:3",
+                                "--imputer-epochs", "2", "--imputer-episodes", "10"]) == 0
+    md = open(os.path.join(out, "failure_tables.md")).read()
+    assert "| RME |" in md and "| Imputed |" in md and "Figure 8" in md
+    for f in ("fig3_probe-reach.png", "fig8_probe-reach.png", "failure_tables.json"):
+        assert os.path.getsize(os.path.join(out, f)) > 0
+    assert os.path.isfile(os.path.join(probe_run, "imputer_mlp-h3", "imputer.json"))  # cached
