@@ -42,6 +42,11 @@ for item in "$@"; do
     fidelity)
       timeout "$limit" python3 benchmarks/solver_fidelity.py --episodes 1024 \
         $( [ -d $RUNS/ppo/checkpoints ] && echo --run $RUNS/ppo ) --out "$OUT/solver_fidelity.json" ;;
+    sweep)
+      timeout "$limit" python3 benchmarks/sweep_speed.py --env walker-walk \
+        $( [ -d $RUNS/ppo/checkpoints ] && echo --run $RUNS/ppo ) --out "$OUT/sweep_speed.json" ;;
+    eval)
+      timeout "$limit" python3 eval.py --run $RUNS/ppo --fail "none;each" --out-dir "$OUT/eval" ;;
     cassie-throughput)
       timeout "$limit" python3 benchmarks/cassie_throughput.py --worlds 1024 4096 8192 --steps 200 --out "$OUT/cassie_throughput.json" ;;
     *) echo "unknown step $step" ;;
