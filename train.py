@@ -62,8 +62,10 @@ def _full_parser(algo_mod) -> argparse.ArgumentParser:
                        help="encoder kind (= --encoder.kind): rme, rme-tokens, mlp, mlp-sd, mlp-netdrop")
     short.add_argument("--steps", dest="total_env_steps", type=int, default=None,
                        help="total environment steps (= --total-env-steps)")
-    short.add_argument("--lr", dest="learning_rate", type=float, default=None,
-                       help="learning rate (= --learning-rate)")
+    names = config_lib.flatten_names(algo_mod.Config)
+    if "lr" not in names and "learning_rate" in names:
+        short.add_argument("--lr", dest="learning_rate", type=float, default=None,
+                           help="learning rate (= --learning-rate)")
     config_lib.add_arguments(p, algo_mod.Config)
     return p
 

@@ -75,8 +75,13 @@ def load_spec(run_dir: str) -> RunSpec:
 
 
 def build(spec: RunSpec):
-    """-> (env, trainer) for a spec; env overrides are applied through the registry."""
-    env = envs_lib.make(spec.env, **_env_overrides(spec.env, spec.env_overrides))
+    """-> (env, trainer) for a spec; env overrides are applied through the registry.
+
+    An algorithm config may require env settings (TD-MPC2: action repeat and episode length,
+    ``cfg.env_overrides``); explicit ``spec.env_overrides`` come on top of them.
+    """
+    required = dict(getattr(spec.algo_config, "env_overrides", {}) or {})
+    env = envs_lib.make(spec.env, **{**required, **_env_overrides(spec.env, spec.env_overrides)})
     trainer = algo_module(spec.algo).make_train(spec.algo_config, env)
     return env, trainer
 
@@ -138,15 +143,16 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         like = jax.eval_shape(init, keys)
         state, meta = ckpt.restore(like, resume_step,
                                    expect={k: meta_base[k] for k in ("env", "algo", "num_seeds")})
-        if shardings is not None:
-            state = jax.device_put(state, shardings)
+        # Restored arrays are committed to a device; a fresh state is not. Re-place them as a
+        # fresh state is placed, so resuming runs the very same compiled program (and its cache).
+        state = _place(state, shardings)
         prior = float(meta.get("elapsed_s", 0.0))
         iteration = int(meta["iteration"])
         metrics_log.truncate_after(iteration)
         log(f"resumed {run_dir} at iteration {iteration} ({iteration * trainer.env_steps_per_iteration:,} env steps)")
     write_json_atomic(os.path.join(run_dir, "config.json"), spec.to_json())
     if not resume:
-        state = jax.block_until_ready(_strong_types(init(keys)))
+        state = jax.block_until_ready(_place(init(keys), shardings))
         prior, iteration = 0.0, 0
     elapsed = lambda: prior + time.time() - start  # noqa: E731
 
@@ -214,11 +220,14 @@ def _write_summary(run_dir, rows, iteration, steps_per_it, elapsed_s) -> None:
         "best_eval_return": max((r["eval/return"] for r in evals), default=None)})
 
 
-def _strong_types(state):
-    """Drop weak types (e.g. a normaliser's python-float field), as a restored checkpoint does,
-    so a fresh and a resumed run compile the very same program (and hit XLA's cache)."""
-    return jax.tree.map(lambda x: x.astype(x.dtype) if not x.weak_type else
-                        jax.device_put(np.asarray(x), x.sharding), state)
+def _place(state, shardings):
+    """Place a fresh or a restored state the same way (through host memory: no weak types, no
+    committed-device or empty-mesh annotations), so both compile to the very same program and
+    a resumed run reuses the compilation cache."""
+    state = jax.tree.map(np.asarray, state)
+    if shardings is not None:
+        return jax.device_put(state, shardings)
+    return jax.tree.map(jnp.asarray, state)
 
 
 def _make_eval(env, trainer):
