@@ -29,7 +29,10 @@ from envs.cassie import LAYOUT, RewardConfig, RewardInputs, reward_terms, swing_
 
 B = 4
 STEPS = 40  # 1 s of policy steps
-FIGURES = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference", "cassie_figures.json")
+# The reference figures the MJCF was authored from live outside the repository (the team's
+# shared material, next to the checkout); RME_JAX_CASSIE_FIGURES points elsewhere.
+FIGURES = os.environ.get("RME_JAX_CASSIE_FIGURES", os.path.join(
+    os.path.dirname(__file__), "..", "..", "shared", "reference", "cassie_figures.json"))
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +74,8 @@ def _connect_violation(env, d):
 
 # --- the MJCF against the figures (CPU MuJoCo, no compile) -----------------------------------
 def test_model_matches_figures():
+    if not os.path.isfile(FIGURES):
+        pytest.skip(f"reference figures not found at {FIGURES} (set RME_JAX_CASSIE_FIGURES)")
     fig = json.load(open(FIGURES))
     m = mujoco.MjModel.from_xml_path(os.path.join(envs.base.XML_DIR, "cassie.xml"))
     assert (m.nq, m.nv, m.nu) == (fig["nq"], fig["nv"], fig["nu"])
