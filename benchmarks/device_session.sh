@@ -48,7 +48,7 @@ for item in "$@"; do
     eval)
       timeout "$limit" python3 eval.py --run $RUNS/ppo --fail "none;each" --out-dir "$OUT/eval" ;;
     cassie-throughput)
-      timeout "$limit" python3 benchmarks/cassie_throughput.py --worlds 1024 4096 8192 --steps 200 --out "$OUT/cassie_throughput.json" ;;
+      timeout "$limit" python3 benchmarks/cassie_throughput.py --worlds ${CASSIE_WORLDS:-1024 4096 8192} --steps 200 --out "$OUT/cassie_throughput.json" ;;
     *) echo "unknown step $step" ;;
   esac
   echo "=== $step rc=$? $(date +%T)"

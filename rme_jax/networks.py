@@ -104,3 +104,14 @@ def tanh_gaussian_log_prob(u, loc, scale):
 
 def gaussian_entropy(scale):
     return jnp.sum(0.5 + LOG_SQRT_2PI + jnp.log(scale), axis=-1)
+
+
+def tanh_gaussian_entropy(loc, scale, key):
+    """One-sample estimate of the entropy of the action tanh(u), u ~ N(loc, scale):
+    H[tanh(u)] = H[u] + E[log |d tanh(u)/du|], the expectation taken at a reparameterised sample.
+
+    Unlike the pre-tanh Gaussian entropy, this does not grow without bound as the scale grows:
+    a saturated tanh has a log-Jacobian that falls as fast as the Gaussian entropy rises.
+    """
+    u = loc + scale * jax.random.normal(key, loc.shape)
+    return gaussian_entropy(scale) + tanh_log_det_jacobian(u)

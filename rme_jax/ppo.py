@@ -31,7 +31,7 @@ from rme_jax import masks as masks_lib
 from rme_jax import sharding
 from rme_jax.config import field
 from rme_jax.encoder import EncoderConfig
-from rme_jax.networks import Actor, Critic, gaussian_entropy, gaussian_log_prob
+from rme_jax.networks import Actor, Critic, gaussian_log_prob, tanh_gaussian_entropy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,14 +295,15 @@ class PPOTrainer:
         tr, carry0, adv, targets = mb  # tr leaves [Bm, T, ...]
         cfg = self.cfg
         obs_n = self._normalize(normalizer, tr.obs)
+        k_drop, k_ent = jax.random.split(key)
         loc, scale, _ = self.actor.apply(params["actor"], obs_n, tr.mask, tr.first, carry0,
-                                         train=True, rngs={"dropout": key})
+                                         train=True, rngs={"dropout": k_drop})
         log_prob = gaussian_log_prob(tr.u, loc, scale)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         pg_loss, ratio = ppo_policy_loss(log_prob, tr.log_prob, adv, cfg.clip_eps)
         values = self.critic.apply(params["critic"], self._critic_input(obs_n, tr.mask))
         v_loss = 0.5 * jnp.mean((values - targets) ** 2)
-        entropy = jnp.mean(gaussian_entropy(scale))
+        entropy = jnp.mean(tanh_gaussian_entropy(loc, scale, k_ent))
         total = pg_loss + cfg.value_cost * v_loss - cfg.entropy_cost * entropy
         return total, {"loss/policy": pg_loss, "loss/value": v_loss, "loss/entropy": entropy,
                        "loss/approx_kl": jnp.mean((ratio - 1.0) - jnp.log(ratio)),
