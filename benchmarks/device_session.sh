@@ -26,6 +26,9 @@ for item in "$@"; do
         --physics fast --out "$OUT/env_throughput.json"
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 8192 \
         --physics reference --out "$OUT/env_throughput_reference.json" ;;
+    throughput-stale)
+      timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 8192 \
+        --physics fast --stale-observations --out "$OUT/env_throughput_stale.json" ;;
     encoder)
       timeout "$limit" python3 benchmarks/encoder_bench.py --batch 4096 --ppo-envs 2048 --ppo-reps 3 \
         --out "$OUT/encoder.json" ;;

@@ -63,6 +63,8 @@ def main():
     p.add_argument("--worlds", default="1024,4096,8192")
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--physics", default=None, help="comma-separated presets (walker: fast,reference)")
+    p.add_argument("--stale-observations", action="store_true",
+                   help="walker: skip the post-step kinematics pass (observations one physics step stale)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     presets = physics_presets(args.env)
@@ -70,16 +72,20 @@ def main():
     rows = []
     for name in names:
         kwargs = {} if presets.get(name) is None else {"physics": presets[name]}
+        if args.stale_observations:
+            kwargs["exact_observations"] = False
         env = envs.make(args.env, **kwargs)
         for w in [int(x) for x in args.worlds.split(",")]:
-            row = {"env": args.env, "physics": name, **measure(env, w, args.steps)}
+            row = {"env": args.env, "physics": name,
+                   "observations": "stale" if args.stale_observations else "exact",
+                   **measure(env, w, args.steps)}
             rows.append(row)
             print(table([row], list(row)), flush=True)
     info = device_info()
     info["peak_bytes"] = peak_bytes()
     write(args.out, {"info": info, "rows": rows})
     print(f"\n{info['device']} ({info['platform']}, jax {info['jax']})")
-    print(table(rows, ["env", "physics", "worlds", "compile_s", "run_s", "steps_per_s", "nan_resets"]))
+    print(table(rows, ["env", "physics", "observations", "worlds", "compile_s", "run_s", "steps_per_s", "nan_resets"]))
 
 
 if __name__ == "__main__":

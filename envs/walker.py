@@ -64,6 +64,10 @@ class WalkerConfig(EnvConfig):
     episode_length: int = 1000
     n_substeps: int = 10
     physics: PhysicsConfig = PHYSICS_PRESETS["fast"]
+    # True: observe the integrated state, as dm_control does (one extra kinematics pass per
+    # control step). False: reuse the kinematics mjx.step computed before its last integration,
+    # one 2.5 ms physics step stale (what MJX envs commonly do); for throughput comparisons.
+    exact_observations: bool = True
 
 
 class Walker(MjxEnv):
@@ -135,7 +139,8 @@ class Walker(MjxEnv):
 
     def _control_step(self, data, action, info):
         data = self._physics_steps(data, action, self.config.n_substeps)
-        data = self._sense(data)
+        if self.config.exact_observations:
+            data = self._sense(data)
         terms = self.reward_terms(data)
         metrics = {k: terms[k] for k in self.metric_names}
         return data, self.observe(data), terms["reward"], jnp.zeros(()), info, metrics
