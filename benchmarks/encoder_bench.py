@@ -58,12 +58,12 @@ def encoder_rows(batch: int, reps: int) -> list[dict]:
     return rows
 
 
-def ppo_rows(num_envs: int, reps: int) -> list[dict]:
+def ppo_rows(num_envs: int, reps: int, overrides: dict, on_row=None) -> list[dict]:
     env = envs.make("walker-walk")
     rows = []
     for kind in ("mlp", "rme"):
         cfg = ppo.preset("walker-walk")
-        cfg = dataclasses.replace(cfg, num_envs=num_envs,
+        cfg = dataclasses.replace(cfg, num_envs=num_envs, **overrides,
                                   encoder=dataclasses.replace(cfg.encoder, kind=kind))
         trainer = ppo.make_train(cfg, env)
         state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
@@ -78,7 +78,9 @@ def ppo_rows(num_envs: int, reps: int) -> list[dict]:
             times.append(time.perf_counter() - t)
         it = float(np.median(times))
         rows.append({"encoder": kind, "num_envs": num_envs, "iteration_s": it, "compile_s": compile_s,
-                     "env_steps_per_s": cfg.env_steps_per_iteration / it})
+                     "env_steps_per_s": cfg.env_steps_per_iteration / it, **overrides})
+        if on_row:
+            on_row(rows)
     base = rows[0]["iteration_s"]
     for r in rows:
         r["overhead_vs_mlp"] = r["iteration_s"] / base - 1.0
@@ -91,14 +93,20 @@ def main():
     p.add_argument("--reps", type=int, default=20)
     p.add_argument("--ppo-envs", type=int, default=2048, help="0 skips the PPO iteration timing")
     p.add_argument("--ppo-reps", type=int, default=3)
+    p.add_argument("--ppo-set", action="append", default=[], metavar="FIELD=INT",
+                   help="override an integer PPO config field of the timed iteration (repeatable)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     enc = encoder_rows(args.batch, args.reps)
     print(table(enc, ["encoder", "params", "fwd_ms", "fwd_bwd_ms"]), flush=True)
-    full = ppo_rows(args.ppo_envs, args.ppo_reps) if args.ppo_envs else []
+    info = device_info()
+    write(args.out, {"info": info, "batch": args.batch, "encoders": enc, "ppo_iteration": []})
+    overrides = {k: int(v) for k, v in (item.split("=", 1) for item in args.ppo_set)}
+    partial = lambda rows: write(args.out, {"info": info, "batch": args.batch,  # noqa: E731
+                                            "encoders": enc, "ppo_iteration": rows})
+    full = ppo_rows(args.ppo_envs, args.ppo_reps, overrides, partial) if args.ppo_envs else []
     if full:
         print(table(full, ["encoder", "num_envs", "iteration_s", "env_steps_per_s", "overhead_vs_mlp", "compile_s"]))
-    info = device_info()
     write(args.out, {"info": info, "batch": args.batch, "encoders": enc, "ppo_iteration": full})
     print(f"{info['device']} ({info['platform']}, jax {info['jax']}), batch {args.batch}")
 

@@ -30,6 +30,7 @@ from rme_jax.sensors import UnknownNameError
 
 ALGOS = {"ppo": "rme_jax.ppo", "tdmpc2": "rme_jax.tdmpc2"}
 # Fields that may change when a run is resumed (they do not change the network or the data).
+AGENT_DIR = "agent"  # per run: the latest agent export (rme_jax.failure_eval loads it)
 RESUMABLE_CHANGES = ("total_env_steps", "eval_every", "eval_envs", "checkpoint_every")
 
 
@@ -128,6 +129,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     cfg = spec.algo_config
     env, trainer = build(spec)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    export = Checkpointer(os.path.join(run_dir, AGENT_DIR), max_to_keep=1)
+    agent_params = jax.jit(jax.vmap(trainer.agent_params))
     metrics_log = MetricsLog(run_dir)
     meta_base = checkpoint_meta(spec)
     keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
@@ -155,6 +158,12 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         state = jax.block_until_ready(_place(init(keys), shardings))
         prior, iteration = 0.0, 0
     elapsed = lambda: prior + time.time() - start  # noqa: E731
+
+    def save(it, st):
+        meta = dict(meta_base, iteration=it, elapsed_s=elapsed())
+        ckpt.save(it, st, meta)
+        # the agent alone (policy params + normaliser), small enough to copy around for eval
+        export.save(it, agent_params(st), dict(meta, kind="agent"))
 
     evaluate = _make_eval(env, trainer) if cfg.eval_envs else None
     chunk_fns: dict[int, Any] = {}
@@ -187,10 +196,12 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
                 rows[-1]["eval/seconds"] = time.time() - t_eval
             metrics_log.append(rows)
             if last or chunks_done % spec.checkpoint_every == 0:
-                ckpt.save(iteration, state, dict(meta_base, iteration=iteration, elapsed_s=elapsed()))
+                save(iteration, state)
             _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
             metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
             _update_bar(bar, n * steps_per_it, rows[-1], metrics_log.rows)
+        if chunks_done and ckpt.latest_step() != iteration:  # stopped early: keep the last chunk
+            save(iteration, state)
     except KeyboardInterrupt:
         saved = ckpt.latest_step()
         if saved != iteration:

@@ -76,7 +76,16 @@ def load_run(run_dir: str | None = None, step: int | None = None, env: str | Non
     if env is not None and env != spec.env:
         raise CheckpointError(f"run {run_dir} was trained on {spec.env!r}, not {env!r}; "
                               f"evaluate it as {spec.env!r} or pick a run of {env!r}")
+    # The agent export (params + normaliser only) is preferred when it holds the wanted step;
+    # the full training checkpoint (with env state and optimiser) is the fallback.
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    export_dir = os.path.join(run_dir, driver.AGENT_DIR)
+    use_export = False
+    if os.path.isdir(export_dir):
+        export = Checkpointer(export_dir, max_to_keep=1)
+        if export.steps() and (step is None and (not ckpt.steps() or export.latest_step()
+                                                 >= ckpt.latest_step()) or step in export.steps()):
+            ckpt, use_export = export, True
     meta = ckpt.read_meta(step)
     want = driver.checkpoint_meta(spec)
     for key in ("env", "algo", "num_seeds"):  # before building anything
@@ -88,8 +97,13 @@ def load_run(run_dir: str | None = None, step: int | None = None, env: str | Non
     env_obj, trainer = driver.build(spec)
     keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
     like = jax.eval_shape(jax.vmap(trainer.init), keys)
-    state, meta = ckpt.restore(like, step, expect={k: want[k] for k in ("env", "algo", "num_seeds")})
-    params = jax.jit(jax.vmap(trainer.agent_params))(state)
+    expect = {k: want[k] for k in ("env", "algo", "num_seeds")}
+    if use_export:
+        like = jax.eval_shape(jax.vmap(trainer.agent_params), like)
+        params, meta = ckpt.restore(like, step, expect=expect)
+    else:
+        state, meta = ckpt.restore(like, step, expect=expect)
+        params = jax.jit(jax.vmap(trainer.agent_params))(state)
     return LoadedRun(run_dir, spec, env_obj, trainer, params, int(meta["step"]))
 
 

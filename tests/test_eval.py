@@ -219,3 +219,22 @@ def test_failure_tables_script_on_a_tiny_run(probe_run, tmp_path):
     for f in ("fig3_probe-reach.png", "fig8_probe-reach.png", "failure_tables.json"):
         assert os.path.getsize(os.path.join(out, f)) > 0
     assert os.path.isfile(os.path.join(probe_run, "imputer_mlp-h3", "imputer.json"))  # cached
+
+
+def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, loaded, tmp_path):
+    run, _, _ = loaded
+    assert os.path.isdir(os.path.join(probe_run, driver.AGENT_DIR))
+    assert fe.Checkpointer(os.path.join(probe_run, driver.AGENT_DIR)).steps() == [run.step]
+    # the same params through the full training checkpoint (export hidden)
+    full_only = str(tmp_path / "full_only")
+    shutil.copytree(probe_run, full_only, ignore=shutil.ignore_patterns(driver.AGENT_DIR))
+    full = fe.load_run(full_only)
+    for a, b in zip(jax.tree.leaves(run.params), jax.tree.leaves(full.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a run copied without its (large) training checkpoints still evaluates
+    export_only = str(tmp_path / "export_only")
+    shutil.copytree(probe_run, export_only, ignore=shutil.ignore_patterns("checkpoints"))
+    alone = fe.load_run(export_only)
+    assert alone.step == run.step
+    for a, b in zip(jax.tree.leaves(run.params), jax.tree.leaves(alone.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
