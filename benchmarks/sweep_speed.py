@@ -86,9 +86,15 @@ def main(argv=None) -> int:
               "compile_s": compile_s, "run_s": runs[0], "run_s_repeat": runs[1],
               "total_s": compile_s + runs[0], "agent_steps_per_s": steps / runs[1],
               "target_met": compile_s + runs[0] < 60.0, "peak_bytes": peak_bytes(),
-              "return_shape": list(ret.shape), "mean_return_per_failure": dict(zip(names, ret.mean((1, 2)).tolist()))}
+              "return_shape": list(ret.shape), "mean_return_per_failure": dict(zip(names, ret.mean((1, 2)).tolist())),
+              "summary": evaluation.summarize(names, list(ret))}
     print(table([dict(result, target_met=str(result["target_met"]))], ["device", "env", "num_failures", "seeds", "episodes", "episode_length",
                            "compile_s", "run_s", "run_s_repeat", "agent_steps_per_s", "target_met"]))
+    summ = result["summary"]
+    if "retention" in summ:
+        print(f"no failure {summ['no_failure']:.1f}; single failures: min {summ['min']:.1f} "
+              f"({summ['min_sensor']}), max {summ['max']:.1f} ({summ['max_sensor']}), mean "
+              f"{summ['mean']:.1f} = {100 * summ['retention']:.1f}% of no failure")
     write(args.out, result)
     return 0
 
