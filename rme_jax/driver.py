@@ -8,6 +8,7 @@ axis of the whole training state (``jax.vmap`` of ``init`` and ``run_chunk``), s
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import importlib
@@ -165,7 +166,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         # the agent alone (policy params + normaliser), small enough to copy around for eval
         export.save(it, agent_params(st), dict(meta, kind="agent"))
 
-    evaluate = _make_eval(env, trainer) if cfg.eval_envs else None
+    evaluate = (_Evaluator(env, trainer, spec, state, background=shardings is None)
+                if cfg.eval_envs else None)
     chunk_fns: dict[int, Any] = {}
     total = trainer.num_iterations
     steps_per_it = trainer.env_steps_per_iteration
@@ -192,7 +194,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             last = iteration >= total
             if cfg.eval_envs and (last or (cfg.eval_every and chunks_done % cfg.eval_every == 0)):
                 t_eval = time.time()
-                rows[-1].update(_run_eval(evaluate, trainer, state, spec, iteration))
+                rows[-1].update(evaluate(state, iteration))
                 rows[-1]["eval/seconds"] = time.time() - t_eval
             metrics_log.append(rows)
             if last or chunks_done % spec.checkpoint_every == 0:
@@ -247,11 +249,45 @@ def _make_eval(env, trainer):
     return jax.jit(jax.vmap(evaluate, in_axes=(0, None, 0)))
 
 
-def _run_eval(evaluate, trainer, state, spec: RunSpec, iteration: int) -> dict[str, float]:
-    params = jax.vmap(trainer.agent_params)(state)
-    mask = jnp.ones((trainer.env.layout.num_droppable,))
-    keys = jax.random.split(jax.random.PRNGKey(10_000 + iteration), spec.num_seeds)
-    out = jax.device_get(evaluate(params, mask, keys))
+class _Evaluator:
+    """The no-failure evaluation between chunks.
+
+    With ``background`` its program is compiled in a worker thread from the start, while the
+    first training chunk compiles (XLA compiles release the GIL), so the first evaluation does
+    not add its own compile time to the run's wall-clock. Any failure there falls back to the
+    plain jitted function, which compiles on first use.
+    """
+
+    def __init__(self, env, trainer, spec: RunSpec, state, background: bool = True):
+        self.trainer, self.spec = trainer, spec
+        self.fn = _make_eval(env, trainer)
+        self._future = None
+        if background:
+            params = jax.eval_shape(jax.vmap(trainer.agent_params), state)
+            mask = jax.ShapeDtypeStruct((trainer.env.layout.num_droppable,), jnp.float32)
+            keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), spec.num_seeds))
+            pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
+            self._future = pool.submit(lambda: self.fn.lower(params, mask, keys).compile())
+            pool.shutdown(wait=False)
+
+    def __call__(self, state, iteration: int) -> dict[str, float]:
+        params = jax.vmap(self.trainer.agent_params)(state)
+        mask = jnp.ones((self.trainer.env.layout.num_droppable,), jnp.float32)
+        keys = jax.random.split(jax.random.PRNGKey(10_000 + iteration), self.spec.num_seeds)
+        out = None
+        if self._future is not None:
+            try:
+                out = self._future.result()(params, mask, keys)
+            except Exception as e:  # noqa: BLE001 -- e.g. argument placement: use the jitted path
+                log(f"background-compiled evaluation unusable ({type(e).__name__}: {e}); "
+                    "evaluating through jit")
+                self._future = None
+        if out is None:
+            out = self.fn(params, mask, keys)
+        return _eval_row(jax.device_get(out))
+
+
+def _eval_row(out) -> dict[str, float]:
     per_seed = out["return"].mean(-1)
     return {"eval/return": float(per_seed.mean()), "eval/return_std": float(out["return"].std()),
             "eval/return_seed_std": float(per_seed.std()), "eval/fall_rate": float(out["fell"].mean())}

@@ -74,3 +74,18 @@ def test_walker_run_resumed_equals_uninterrupted(tmp_path):
     for r in rows:
         assert all(np.isfinite(v) for v in r.values() if isinstance(v, float)), r
     assert Checkpointed(b_dir) == [1, 2]
+
+
+def test_background_compiled_evaluation_equals_the_jitted_one():
+    cfg = ppo.Config(num_envs=8, unroll_length=10, rollouts_per_iteration=2, num_minibatches=2,
+                     update_epochs=2, eval_envs=4,
+                     encoder=EncoderConfig(kind="rme", d_model=16, num_heads=2, ff_dim=16, hidden=(16,)),
+                     policy_hidden=(16,), value_hidden=(16,))
+    spec = driver.RunSpec(env="probe-reach", algo="ppo", algo_config=cfg, num_seeds=2)
+    env, trainer = driver.build(spec)
+    state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.PRNGKey(0), 2))
+    background = driver._Evaluator(env, trainer, spec, state, background=True)
+    plain = driver._Evaluator(env, trainer, spec, state, background=False)
+    a, b = background(state, 3), plain(state, 3)
+    assert background._future is not None, "the background-compiled program was not used"
+    assert a == b and np.isfinite(a["eval/return"])
