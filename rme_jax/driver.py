@@ -279,8 +279,8 @@ class _Evaluator:
             try:
                 out = self._future.result()(params, mask, keys)
             except Exception as e:  # noqa: BLE001 -- e.g. argument placement: use the jitted path
-                log(f"background-compiled evaluation unusable ({type(e).__name__}: {e}); "
-                    "evaluating through jit")
+                print(f"background-compiled evaluation unusable ({type(e).__name__}: {e}); "
+                      "evaluating through jit", file=sys.stderr)
                 self._future = None
         if out is None:
             out = self.fn(params, mask, keys)
