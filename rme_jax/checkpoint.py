@@ -83,7 +83,7 @@ class Checkpointer:
             raise CheckpointError(
                 f"checkpoint {self._path(step)} does not match this network/config:\n"
                 + "\n".join(diffs[:8]))
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _payload(like))
+        abstract = jax.tree.map(_restore_target, _payload(like))
         try:
             out = self._manager.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract)))
@@ -112,6 +112,16 @@ class Checkpointer:
                 if others else "")
         return CheckpointError(f"checkpoint {self._path(step)} is unreadable "
                                f"({type(err).__name__}: {str(err)[:200]}).{hint}")
+
+
+def _restore_target(x) -> jax.ShapeDtypeStruct:
+    """Where a leaf is restored: the sharding of ``like``'s leaf if it has one, else the default
+    device. Never the sharding recorded in the checkpoint, so a run saved on a GPU (or on more
+    devices) restores on a CPU-only machine."""
+    sharding = getattr(x, "sharding", None)
+    if sharding is None:
+        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding)
 
 
 def _payload(tree) -> dict[str, Any]:

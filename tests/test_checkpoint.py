@@ -63,3 +63,30 @@ def test_mismatched_env_or_network_is_refused(tmp_path):
         ck.restore(_state(), step=9)
     with pytest.raises(CheckpointError, match="no checkpoint in"):
         Checkpointer(str(tmp_path / "empty")).restore(_state())
+
+
+SAVE_ON_SECOND_DEVICE = """
+import sys, jax, jax.numpy as jnp
+sys.path.insert(0, {root!r})
+from rme_jax.checkpoint import Checkpointer
+dev = jax.devices()[1]
+state = {{"w": jax.device_put(jnp.arange(3.0), dev), "k": jax.device_put(jnp.int32(5), dev)}}
+Checkpointer({path!r}).save(2, state, {{"env": "walker-walk"}})
+"""
+
+
+def test_a_checkpoint_saved_on_another_device_topology_restores_here(tmp_path):
+    """A run saved on a GPU (or on several devices) must restore on a one-CPU machine: the saved
+    arrays record a device ('cuda:0', here 'cpu:1') that this process does not have."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    subprocess.run([sys.executable, "-c", SAVE_ON_SECOND_DEVICE.format(root=root, path=str(tmp_path))],
+                   env=env, check=True, capture_output=True)
+    assert len(jax.devices()) == 1 or jax.devices()[0].id == 0
+    out, meta = Checkpointer(str(tmp_path)).restore(
+        {"w": jax.ShapeDtypeStruct((3,), jnp.float32), "k": jax.ShapeDtypeStruct((), jnp.int32)})
+    np.testing.assert_array_equal(out["w"], np.arange(3.0))
+    assert int(out["k"]) == 5 and meta["env"] == "walker-walk"
