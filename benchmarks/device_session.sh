@@ -2,19 +2,53 @@
 # Runs a list of benchmark steps on the GPU device machine, each under its own time limit,
 # writing compact results to $OUT. Usage (from the repo root, on the device):
 #   bash benchmarks/device_session.sh STEP[:SECONDS] ...
-# Steps: throughput, encoder, ppo, ppo-mlp, brax, cassie-throughput, tdmpc2, sweep
+# Steps: throughput, throughput-stale, encoder, ppo / ppo-NAME, brax, fidelity, sweep, eval, tables,
+#        cassie-throughput, cassie / cassie-NAME, tdmpc2 / tdmpc2-NAME
+# The archive $OUT/results.tgz is rewritten after every step, so a call cut off by its limit
+# still returns the steps that finished.
 set -u
 FINAL=${OUT:-/tmp/out}
-OUT=/tmp/stage   # everything is staged here and returned as one archive (the tool returns <= 8 files)
+OUT=${STAGE:-/tmp/stage}   # everything is staged here and returned as one archive (the tool returns <= 8 files)
 mkdir -p "$OUT" "$FINAL"
-trap 'tar czf "$FINAL/results.tgz" -C "$OUT" . && ls -la "$OUT"' EXIT
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+pack() { tar czf "$FINAL/results.tgz.tmp" -C "$OUT" . && mv "$FINAL/results.tgz.tmp" "$FINAL/results.tgz"; }
+trap 'pack; ls -la "$OUT"' EXIT
+# NO_INSTALL=1: use the installed packages (a dry run of the steps on a CPU machine)
+if [ -z "${NO_INSTALL:-}" ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-RUNS=/tmp/runs
+RUNS=${RUNS:-/tmp/runs}
 copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training checkpoints
   [ -d "$2" ] || return
   mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints .) | tar xf - -C "$OUT/runs/$1"
+}
+resumable_run() {  # resumable_run NAME RUN_DIR: the whole run with only its latest checkpoint, as
+  # $FINAL/NAME-run.tgz (unpack it under runs/gpu/ here and carry it back to resume next call)
+  [ -d "$2" ] || return
+  last=$(ls -1 "$2/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+  (cd "$2/.." && tar czf "$FINAL/$1-run.tgz" --exclude="$(basename "$2")/checkpoints/*" \
+     "$(basename "$2")" ${last:+"$(basename "$2")/checkpoints/$last"})
+}
+# train_step STEP LIMIT ENV ALGO: a train.py run named STEP; flags from $PPO_NAME / $CASSIE_NAME /
+# $TDMPC2_NAME (upper case; the bare step reads PPO_FLAGS / CASSIE_FLAGS / TDMPC2_FLAGS). If
+# runs/gpu/STEP was carried here with a checkpoint, the run resumes from it.
+train_step() {
+  local step=$1 limit=$2 env=$3 algo=$4 prefix var rd
+  prefix=$(echo "${step%%-*}" | tr 'a-z' 'A-Z')
+  var=${prefix}_$(echo "${step#*-}" | tr 'a-z-' 'A-Z_'); [ "${step#*-}" = "$step" ] && var=${prefix}_FLAGS
+  echo "flags: ${!var:-}"
+  local mins=$(awk "BEGIN{print ($limit - 45) / 60}")
+  if [ -d "runs/gpu/$step/checkpoints" ]; then
+    mkdir -p $RUNS && cp -r "runs/gpu/$step" "$RUNS/$step"
+    timeout "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins
+  else
+    timeout "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
+      --max-minutes $mins --run-dir $RUNS/$step ${!var:-}
+  fi
+  local rc=$?
+  copy_run "$step" $RUNS/$step
+  return $rc
 }
 # EVAL_RUN: a run directory to evaluate (e.g. one brought back by an earlier call and carried)
 EVAL_RUN=${EVAL_RUN:-$RUNS/ppo}
@@ -36,12 +70,24 @@ for item in "$@"; do
         --ppo-set unroll_length=20 --ppo-set rollouts_per_iteration=2 --ppo-set num_minibatches=16 \
         --ppo-set update_epochs=4 --out "$OUT/encoder.json" ;;
     ppo|ppo-*)
-      # ppo-NAME takes its extra train.py flags from the variable PPO_NAME (upper case)
-      var=PPO_$(echo "${step#ppo-}" | tr 'a-z-' 'A-Z_'); [ "$step" = ppo ] && var=PPO_FLAGS
-      echo "flags: ${!var:-}"
-      timeout "$limit" python3 train.py --env walker-walk --algo ppo --preset default --quiet \
-        --max-minutes $(awk "BEGIN{print ($limit - 45) / 60}") --run-dir $RUNS/$step ${!var:-}
-      copy_run "$step" $RUNS/$step ;;
+      train_step "$step" "$limit" walker-walk ppo ;;
+    cassie|cassie-*)
+      train_step "$step" "$limit" cassie ppo; resumable_run "$step" $RUNS/$step ;;
+    tdmpc2|tdmpc2-*)
+      # a full TD-MPC2 walker run through the training driver (runs/<step>); the curve benchmark
+      # with updates/s and memory is benchmarks/tdmpc2_walker.py (step tdmpc2-bench)
+      if [ "$step" = tdmpc2-bench ]; then
+        timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${TDMPC2_BENCH:-} \
+          --max-seconds $(( limit - 40 )) --out "$OUT/tdmpc2_walker.json"
+      else
+        train_step "$step" "$limit" walker-walk tdmpc2; resumable_run "$step" $RUNS/$step
+      fi ;;
+    tables)
+      # TABLE_ENTRIES: ';'-separated LABEL=RUN_DIR[,impute=..][,data=..] (run dirs of this call
+      # are under /tmp/runs/STEP)
+      IFS=';' read -ra ents <<< "${TABLE_ENTRIES:-RME=$RUNS/ppo}"; args=()
+      for e in "${ents[@]}"; do args+=(--entry "$e"); done
+      timeout "$limit" python3 benchmarks/failure_tables.py --out "$OUT/tables" "${args[@]}" ;;
     brax)
       timeout "$limit" python3 benchmarks/brax_ppo_walker.py --steps ${BRAX_STEPS:-60000000} --evals 20 \
         --out "$OUT/brax_ppo.json" ;;
@@ -58,4 +104,5 @@ for item in "$@"; do
     *) echo "unknown step $step" ;;
   esac
   echo "=== $step rc=$? $(date +%T)"
+  pack
 done

@@ -120,7 +120,10 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     """Train (or resume) the run in ``run_dir``; returns the final stacked training state.
 
     ``max_chunks`` / ``max_seconds`` stop after that many chunks / that much wall-clock time
-    (the run stays resumable), as an interruption would. Ctrl-C saves the last completed chunk
+    (the run stays resumable), as an interruption would. Under ``max_seconds`` a chunk is only
+    started when the last chunk's duration (and the last evaluation's) still fits, so the run
+    ends inside its budget rather than one chunk after it; a run stopped early whose last chunk
+    was not evaluated is evaluated once more at the end (still inside the budget). Ctrl-C saves the last completed chunk
     before exiting. Metrics' ``time_s`` is wall-clock time of the run (compilation, evaluation
     and checkpointing included), summed over resumed sessions. ``devices`` > 1 (None: all local
     devices) shards the env batch over that many devices (rme_jax.sharding); the result is the
@@ -173,9 +176,17 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     steps_per_it = trainer.env_steps_per_iteration
     bar = _progress(total * steps_per_it, iteration * steps_per_it, progress)
     chunks_done = 0
+    chunk_s = eval_s = 0.0  # the latest chunk's and evaluation's wall-clock (compile excluded
+    evaluated_at = None     # after the first chunk); the iteration last evaluated
+
+    def fits_another() -> bool:
+        return max_seconds is None or fits_next_chunk(max_seconds - (time.time() - start),
+                                                      chunks_done, chunk_s, eval_s)
+
     try:
         while iteration < total and (max_chunks is None or chunks_done < max_chunks) \
-                and (max_seconds is None or time.time() - start < max_seconds):
+                and fits_another():
+            t_chunk = time.time()
             n = min(cfg.chunk_iterations, total - iteration)
             if n not in chunk_fns:
                 chunk_fns[n] = jax.jit(jax.vmap(functools.partial(trainer.run_chunk, num_iterations=n)),
@@ -192,16 +203,26 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             iteration += n
             chunks_done += 1
             last = iteration >= total
+            chunk_s = time.time() - t_chunk
             if cfg.eval_envs and (last or (cfg.eval_every and chunks_done % cfg.eval_every == 0)):
                 t_eval = time.time()
                 rows[-1].update(evaluate(state, iteration))
-                rows[-1]["eval/seconds"] = time.time() - t_eval
+                eval_s = rows[-1]["eval/seconds"] = time.time() - t_eval
+                evaluated_at = iteration
             metrics_log.append(rows)
             if last or chunks_done % spec.checkpoint_every == 0:
                 save(iteration, state)
             _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
             metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
             _update_bar(bar, n * steps_per_it, rows[-1], metrics_log.rows)
+        if chunks_done and cfg.eval_envs and evaluated_at != iteration:
+            # stopped early between evaluations: evaluate the final state too
+            t_eval = time.time()
+            final = evaluate(state, iteration)
+            final["eval/seconds"] = time.time() - t_eval
+            metrics_log.update_last(final)
+            _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
+            metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
         if chunks_done and ckpt.latest_step() != iteration:  # stopped early: keep the last chunk
             save(iteration, state)
     except KeyboardInterrupt:
@@ -220,6 +241,12 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             bar.close()
         metrics_log.close()
     return state
+
+
+def fits_next_chunk(seconds_left: float, chunks_done: int, chunk_s: float, eval_s: float) -> bool:
+    """Whether a time-budgeted run starts another chunk: some time must be left and, once a
+    chunk has run, enough for one more like it plus an evaluation like the last one."""
+    return seconds_left > 0 and (chunks_done == 0 or seconds_left >= chunk_s + eval_s)
 
 
 def _write_summary(run_dir, rows, iteration, steps_per_it, elapsed_s) -> None:

@@ -97,6 +97,21 @@ class MetricsLog:
                         self._tb.add_scalar(k, v, r["env_steps"])
             self._tb.flush()
 
+    def update_last(self, fields: dict[str, Any]) -> None:
+        """Merge ``fields`` into the last row (e.g. a final evaluation) and rewrite the JSONL."""
+        if not self.rows:
+            raise ValueError("no row to update")
+        self.rows[-1] = {**self.rows[-1], **fields}
+        with open(self.jsonl + ".tmp", "w") as f:
+            for r in self.rows:
+                f.write(json.dumps(r) + "\n")
+        os.replace(self.jsonl + ".tmp", self.jsonl)
+        if self._tb is not None:
+            for k, v in fields.items():
+                if _is_number(v):
+                    self._tb.add_scalar(k, v, self.rows[-1]["env_steps"])
+            self._tb.flush()
+
     def refresh_views(self, title: str = "") -> None:
         keys = sorted({k for r in self.rows for k in r})
         with open(os.path.join(self.run_dir, "metrics.csv"), "w", newline="") as f:

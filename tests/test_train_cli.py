@@ -89,3 +89,27 @@ def test_background_compiled_evaluation_equals_the_jitted_one():
     a, b = background(state, 3), plain(state, 3)
     assert background._future is not None, "the background-compiled program was not used"
     assert a == b and np.isfinite(a["eval/return"])
+
+
+def test_a_run_stopped_between_evaluations_evaluates_its_final_state(tmp_path):
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
+    assert train.main(args + ["--eval-every", "3", "--max-chunks", "2"]) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+    assert ["eval/return" in r for r in rows] == [False, False, False, True]
+    assert np.isfinite(rows[-1]["eval/return"]) and rows[-1]["eval/seconds"] > 0
+    summary = json.load(open(os.path.join(run, "summary.json")))
+    assert summary["last_eval"]["iteration"] == 4
+    assert train.main(["--resume", run, "--quiet"]) == 0  # chunk 3 is the last: evaluated
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert ["eval/return" in r for r in rows] == [False, False, False, True, False, True]
+
+
+def test_time_budget_starts_a_chunk_only_when_it_and_an_evaluation_fit():
+    assert driver.fits_next_chunk(10.0, 0, 0.0, 0.0)        # the first chunk always starts
+    assert not driver.fits_next_chunk(0.0, 0, 0.0, 0.0)     # unless no time is left
+    assert driver.fits_next_chunk(20.0, 3, 14.0, 6.0)       # 14 + 6 fit in 20
+    assert not driver.fits_next_chunk(19.9, 3, 14.0, 6.0)
+    assert not driver.fits_next_chunk(-1.0, 3, 0.0, 0.0)
