@@ -26,22 +26,26 @@ copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training chec
 resumable_run() {  # resumable_run NAME RUN_DIR: the whole run with only its latest checkpoint, as
   # $FINAL/NAME-run.tgz (unpack it under runs/gpu/ here and carry it back to resume next call)
   [ -d "$2" ] || return
-  last=$(ls -1 "$2/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
-  (cd "$2/.." && tar czf "$FINAL/$1-run.tgz" --exclude="$(basename "$2")/checkpoints/*" \
-     "$(basename "$2")" ${last:+"$(basename "$2")/checkpoints/$last"})
+  local last b tmp=/tmp/resumable.tar
+  last=$(latest_ckpt "$2"); b=$(basename "$2")
+  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" "$b" &&
+   { [ -z "$last" ] || tar rf $tmp "$b/checkpoints/$last"; } &&
+   gzip -c $tmp > "$FINAL/$1-run.tgz"); rm -f $tmp
 }
+latest_ckpt() { ls -1 "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1; }
 # train_step STEP LIMIT ENV ALGO: a train.py run named STEP; flags from $PPO_NAME / $CASSIE_NAME /
 # $TDMPC2_NAME (upper case; the bare step reads PPO_FLAGS / CASSIE_FLAGS / TDMPC2_FLAGS). If
-# runs/gpu/STEP was carried here with a checkpoint, the run resumes from it.
+# runs/gpu/STEP was carried here with a checkpoint, the run resumes from it (RESUME_FLAGS: extra
+# flags of the resumed run, e.g. --max-chunks 1).
 train_step() {
   local step=$1 limit=$2 env=$3 algo=$4 prefix var rd
   prefix=$(echo "${step%%-*}" | tr 'a-z' 'A-Z')
   var=${prefix}_$(echo "${step#*-}" | tr 'a-z-' 'A-Z_'); [ "${step#*-}" = "$step" ] && var=${prefix}_FLAGS
   echo "flags: ${!var:-}"
   local mins=$(awk "BEGIN{print ($limit - 45) / 60}")
-  if [ -d "runs/gpu/$step/checkpoints" ]; then
+  if [ -n "$(latest_ckpt "runs/gpu/$step")" ]; then
     mkdir -p $RUNS && cp -r "runs/gpu/$step" "$RUNS/$step"
-    timeout "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins
+    timeout "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${RESUME_FLAGS:-}
   else
     timeout "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
       --max-minutes $mins --run-dir $RUNS/$step ${!var:-}
@@ -72,7 +76,7 @@ for item in "$@"; do
     ppo|ppo-*)
       train_step "$step" "$limit" walker-walk ppo ;;
     cassie|cassie-*)
-      train_step "$step" "$limit" cassie ppo; resumable_run "$step" $RUNS/$step ;;
+      train_step "$step" "$limit" cassie ppo; rc=$?; resumable_run "$step" $RUNS/$step; (exit $rc) ;;
     tdmpc2|tdmpc2-*)
       # a full TD-MPC2 walker run through the training driver (runs/<step>); the curve benchmark
       # with updates/s and memory is benchmarks/tdmpc2_walker.py (step tdmpc2-bench)
@@ -80,7 +84,7 @@ for item in "$@"; do
         timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${TDMPC2_BENCH:-} \
           --max-seconds $(( limit - 40 )) --out "$OUT/tdmpc2_walker.json"
       else
-        train_step "$step" "$limit" walker-walk tdmpc2; resumable_run "$step" $RUNS/$step
+        train_step "$step" "$limit" walker-walk tdmpc2; rc=$?; resumable_run "$step" $RUNS/$step; (exit $rc)
       fi ;;
     tables)
       # TABLE_ENTRIES: ';'-separated LABEL=RUN_DIR[,impute=..][,data=..] (run dirs of this call
