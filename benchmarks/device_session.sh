@@ -18,33 +18,51 @@ if [ -z "${NO_INSTALL:-}" ]; then
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-RUNS=${RUNS:-/tmp/runs}
+# Run directories live in the repo's ignored runs/device/: they survive between calls for as long
+# as the machine stays warm (a call made right after the last one), so a run resumes there.
+RUNS=${RUNS:-$PWD/runs/device}
 copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training checkpoints
   [ -d "$2" ] || return
   mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints .) | tar xf - -C "$OUT/runs/$1"
 }
-resumable_run() {  # resumable_run NAME RUN_DIR: the whole run with only its latest checkpoint, as
-  # $FINAL/NAME-run.tgz (unpack it under runs/gpu/ here and carry it back to resume next call)
+resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run without its
+  # checkpoints but with its portable export (PPO: the state minus env states), plus the latest
+  # full checkpoint when the archive stays under the tool's 16 MiB a file. Unpack it under
+  # runs/gpu/ here and carry runs/gpu/NAME to resume on another machine.
   [ -d "$2" ] || return
   local last b tmp=/tmp/resumable.tar
   last=$(latest_ckpt "$2"); b=$(basename "$2")
-  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" "$b" &&
-   { [ -z "$last" ] || tar rf $tmp "$b/checkpoints/$last"; } &&
-   gzip -c $tmp > "$FINAL/$1-run.tgz"); rm -f $tmp
+  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" "$b" && gzip -c $tmp > "$FINAL/$1-run.tgz" &&
+   if [ -n "$last" ]; then
+     tar rf $tmp "$b/checkpoints/$last" && gzip -c $tmp > /tmp/resumable-full.tgz &&
+     if [ "$(stat -c %s /tmp/resumable-full.tgz)" -le ${MAX_RETURN_BYTES:-16000000} ]; then
+       mv /tmp/resumable-full.tgz "$FINAL/$1-run.tgz"
+     else
+       echo "$1: full checkpoint too large to return; the archive holds the portable export"
+     fi
+   fi); rm -f $tmp /tmp/resumable-full.tgz
+  if [ "$(stat -c %s "$FINAL/$1-run.tgz")" -gt ${MAX_RETURN_BYTES:-16000000} ]; then
+    echo "$1: even without checkpoints the run is too large to return; it resumes only on this" \
+      "warm machine ($RUNS/$1)"; rm -f "$FINAL/$1-run.tgz"
+  fi
 }
 latest_ckpt() { ls -1 "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1; }
+saved_state() { latest_ckpt "$1"; ls -1 "$1/portable" 2>/dev/null | grep -E '^[0-9]+$' | tail -1; }
 # train_step STEP LIMIT ENV ALGO: a train.py run named STEP; flags from $PPO_NAME / $CASSIE_NAME /
 # $TDMPC2_NAME (upper case; the bare step reads PPO_FLAGS / CASSIE_FLAGS / TDMPC2_FLAGS). If
-# runs/gpu/STEP was carried here with a checkpoint, the run resumes from it (RESUME_FLAGS: extra
-# flags of the resumed run, e.g. --max-chunks 1).
+# $RUNS/STEP (a warm machine) or runs/gpu/STEP (carried here) holds a checkpoint, the run resumes
+# from it (RESUME_FLAGS: extra flags of the resumed run, e.g. --max-chunks 1); a fresh run needs a
+# step name not used before on this machine.
 train_step() {
   local step=$1 limit=$2 env=$3 algo=$4 prefix var rd
   prefix=$(echo "${step%%-*}" | tr 'a-z' 'A-Z')
   var=${prefix}_$(echo "${step#*-}" | tr 'a-z-' 'A-Z_'); [ "${step#*-}" = "$step" ] && var=${prefix}_FLAGS
   echo "flags: ${!var:-}"
   local mins=$(awk "BEGIN{print ($limit - 45) / 60}")
-  if [ -n "$(latest_ckpt "runs/gpu/$step")" ]; then
-    mkdir -p $RUNS && cp -r "runs/gpu/$step" "$RUNS/$step"
+  if [ -n "$(saved_state "$RUNS/$step")" ] || [ -n "$(saved_state "runs/gpu/$step")" ]; then
+    if [ -z "$(saved_state "$RUNS/$step")" ]; then
+      mkdir -p $RUNS && rm -rf "$RUNS/$step" && cp -r "runs/gpu/$step" "$RUNS/$step"
+    fi
     timeout "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${RESUME_FLAGS:-}
   else
     timeout "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
@@ -52,6 +70,7 @@ train_step() {
   fi
   local rc=$?
   copy_run "$step" $RUNS/$step
+  resumable_run "$step" $RUNS/$step
   return $rc
 }
 # EVAL_RUN: a run directory to evaluate (e.g. one brought back by an earlier call and carried)
@@ -73,10 +92,10 @@ for item in "$@"; do
       timeout "$limit" python3 benchmarks/encoder_bench.py --batch 4096 --ppo-envs 8192 --ppo-reps 3 \
         --ppo-set unroll_length=20 --ppo-set rollouts_per_iteration=2 --ppo-set num_minibatches=16 \
         --ppo-set update_epochs=4 --out "$OUT/encoder.json" ;;
-    ppo|ppo-*)
+    ppo|ppo-*)  # every train step also leaves $FINAL/STEP-run.tgz to resume from (resumable_run)
       train_step "$step" "$limit" walker-walk ppo ;;
     cassie|cassie-*)
-      train_step "$step" "$limit" cassie ppo; rc=$?; resumable_run "$step" $RUNS/$step; (exit $rc) ;;
+      train_step "$step" "$limit" cassie ppo ;;
     tdmpc2|tdmpc2-*)
       # a full TD-MPC2 walker run through the training driver (runs/<step>); the curve benchmark
       # with updates/s and memory is benchmarks/tdmpc2_walker.py (step tdmpc2-bench)
@@ -84,7 +103,7 @@ for item in "$@"; do
         timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${TDMPC2_BENCH:-} \
           --max-seconds $(( limit - 40 )) --out "$OUT/tdmpc2_walker.json"
       else
-        train_step "$step" "$limit" walker-walk tdmpc2; rc=$?; resumable_run "$step" $RUNS/$step; (exit $rc)
+        train_step "$step" "$limit" walker-walk tdmpc2
       fi ;;
     tables)
       # TABLE_ENTRIES: ';'-separated LABEL=RUN_DIR[,impute=..][,data=..] (run dirs of this call

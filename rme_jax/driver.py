@@ -32,6 +32,9 @@ from rme_jax.sensors import UnknownNameError
 ALGOS = {"ppo": "rme_jax.ppo", "tdmpc2": "rme_jax.tdmpc2"}
 # Fields that may change when a run is resumed (they do not change the network or the data).
 AGENT_DIR = "agent"  # per run: the latest agent export (rme_jax.failure_eval loads it)
+# per run, for trainers with transient state (PPO's env states): the latest training state
+# without it, small enough to copy to another machine and resume from there
+PORTABLE_DIR = "portable"
 RESUMABLE_CHANGES = ("total_env_steps", "eval_every", "eval_envs", "checkpoint_every")
 
 
@@ -134,6 +137,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     env, trainer = build(spec)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
     export = Checkpointer(os.path.join(run_dir, AGENT_DIR), max_to_keep=1)
+    transient = tuple(getattr(trainer, "transient_fields", ()))
+    portable = Checkpointer(os.path.join(run_dir, PORTABLE_DIR), max_to_keep=1) if transient else None
     agent_params = jax.jit(jax.vmap(trainer.agent_params))
     metrics_log = MetricsLog(run_dir)
     meta_base = checkpoint_meta(spec)
@@ -148,8 +153,17 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
 
     if resume:
         like = jax.eval_shape(init, keys)
-        state, meta = ckpt.restore(like, resume_step,
-                                   expect={k: meta_base[k] for k in ("env", "algo", "num_seeds")})
+        expect = {k: meta_base[k] for k in ("env", "algo", "num_seeds")}
+        if (ckpt.latest_step() is None and portable is not None
+                and portable.latest_step() is not None):
+            # only the portable export came along (a run copied from another machine): the
+            # training state without its transient part, which starts afresh
+            part, meta = portable.restore(_portable(like, transient), resume_step, expect=expect)
+            state = init(keys).replace(**part)
+            log(f"resumed from {portable.directory} (no full checkpoint here): "
+                f"the {', '.join(transient)} state starts afresh")
+        else:
+            state, meta = ckpt.restore(like, resume_step, expect=expect)
         # Restored arrays are committed to a device; a fresh state is not. Re-place them as a
         # fresh state is placed, so resuming runs the very same compiled program (and its cache).
         state = _place(state, shardings)
@@ -168,6 +182,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         ckpt.save(it, st, meta)
         # the agent alone (policy params + normaliser), small enough to copy around for eval
         export.save(it, agent_params(st), dict(meta, kind="agent"))
+        if portable is not None:
+            portable.save(it, _portable(st, transient), dict(meta, kind="portable"))
 
     evaluate = (_Evaluator(env, trainer, spec, state, background=shardings is None)
                 if cfg.eval_envs else None)
@@ -241,6 +257,12 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             bar.close()
         metrics_log.close()
     return state
+
+
+def _portable(state, transient: tuple[str, ...]) -> dict[str, Any]:
+    """The fields of a training state (a dataclass) other than the ``transient`` ones."""
+    return {f.name: getattr(state, f.name) for f in dataclasses.fields(state)
+            if f.name not in transient}
 
 
 def fits_next_chunk(seconds_left: float, chunks_done: int, chunk_s: float, eval_s: float) -> bool:

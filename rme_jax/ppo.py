@@ -181,6 +181,8 @@ class PPOAgent:
 
 class PPOTrainer:
     shard_axes = {"rollout": 0}  # env-batched fields of TrainState (see rme_jax.sharding)
+    # fields a portable checkpoint leaves out: a resume from it restarts the episodes
+    transient_fields = ("rollout",)
 
     def __init__(self, cfg: Config, env):
         self.cfg, self.env = cfg, env

@@ -113,3 +113,37 @@ def test_time_budget_starts_a_chunk_only_when_it_and_an_evaluation_fit():
     assert driver.fits_next_chunk(20.0, 3, 14.0, 6.0)       # 14 + 6 fit in 20
     assert not driver.fits_next_chunk(19.9, 3, 14.0, 6.0)
     assert not driver.fits_next_chunk(-1.0, 3, 0.0, 0.0)
+
+
+def test_resume_from_the_portable_export_alone(tmp_path):
+    """A PPO run copied without its full checkpoints (too big to move: they hold every env's
+    state) resumes from the portable export: learned state restored exactly, episodes afresh."""
+    import shutil
+
+    cfg = ppo.Config(total_env_steps=8 * 10 * 2 * 4, num_envs=8, unroll_length=10,
+                     rollouts_per_iteration=2, num_minibatches=2, update_epochs=1,
+                     chunk_iterations=2, eval_envs=0,
+                     encoder=EncoderConfig(kind="rme", d_model=16, num_heads=2, ff_dim=16, hidden=(16,)),
+                     policy_hidden=(16,), value_hidden=(16,))
+    spec = driver.RunSpec(env="probe-reach", algo="ppo", algo_config=cfg)
+    run = str(tmp_path / "run")
+    a = driver.run(spec, run, max_chunks=1, progress=False)
+    assert os.path.isdir(os.path.join(run, driver.PORTABLE_DIR))
+    shutil.rmtree(os.path.join(run, "checkpoints"))
+    logs = []
+    b = driver.run(spec, run, resume=True, max_chunks=0, progress=False, log=logs.append)
+    assert any("starts afresh" in m and "rollout" in m for m in logs), logs
+    for field in ("params", "opt_state", "normalizer", "key", "iteration"):
+        for x, y in zip(jax.tree.leaves(getattr(a, field)), jax.tree.leaves(getattr(b, field))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=field)
+    fresh = jax.vmap(driver.build(spec)[1].init)(jax.random.split(jax.random.PRNGKey(spec.seed), 1))
+    np.testing.assert_array_equal(np.asarray(b.rollout.env_state.obs), np.asarray(fresh.rollout.env_state.obs))
+    driver.run(spec, run, resume=True, progress=False)  # and it trains on to the end
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+    assert Checkpointed(run) == [4]
+    shutil.rmtree(os.path.join(run, "checkpoints"))
+    shutil.rmtree(os.path.join(run, driver.PORTABLE_DIR))
+    from rme_jax.checkpoint import CheckpointError
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        driver.run(spec, run, resume=True, progress=False)
