@@ -134,7 +134,11 @@ class Walker(MjxEnv):
         qpos = self.initial_qpos(rng)
         data = mjx.make_data(self.mjx_model)
         data = data.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
-        data = mjx.forward(self.mjx_model, data)
+        # Kinematics and sensors only, not a whole mjx.forward: the observation needs no more,
+        # and the next mjx.step recomputes everything else from qpos / qvel (the solver's warm
+        # start, qacc_warmstart, is only written by a step, so it is zero either way). Leaving
+        # the constraint solve out of reset takes it out of every program that resets.
+        data = self._sense(data)
         return data, self.observe(data), {}
 
     def _control_step(self, data, action, info):

@@ -197,3 +197,22 @@ def test_registry_errors_list_valid_names():
     cfg = envs.default_config("walker-run")
     assert cfg.task == "run" and cfg.episode_length == 1000
     assert envs.layout("walker-run") is LAYOUT
+
+
+def test_reset_without_a_full_forward_gives_the_same_episode(fast):
+    """Reset computes kinematics and sensors only; an episode from it is the episode from a
+    reset that ran the whole mjx.forward (same observation, same trajectory bit for bit)."""
+    from mujoco import mjx
+
+    env, fns = fast
+    keys = jax.random.split(jax.random.PRNGKey(3), B)
+    state = fns["reset"](keys)
+    full = jax.jit(jax.vmap(lambda d: mjx.forward(env.mjx_model, d)))(state.pipeline_state)
+    other = state.replace(pipeline_state=full, obs=jax.vmap(env.observe)(full))
+    np.testing.assert_allclose(np.asarray(other.obs), np.asarray(state.obs), atol=1e-6)
+    actions = jax.random.uniform(jax.random.PRNGKey(4), (5, B, 6), minval=-1.0, maxval=1.0)
+    for a in actions:
+        state, other = fns["step"](state, a), fns["step"](other, a)
+        np.testing.assert_array_equal(np.asarray(state.obs), np.asarray(other.obs))
+        np.testing.assert_array_equal(np.asarray(state.reward), np.asarray(other.reward))
+    assert np.abs(np.asarray(state.pipeline_state.qvel)).max() > 0.1  # the walker did move
