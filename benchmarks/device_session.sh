@@ -87,6 +87,9 @@ for item in "$@"; do
     throughput-stale)
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 8192 \
         --physics fast --stale-observations --out "$OUT/env_throughput_stale.json" ;;
+    throughput-bare)  # the env against the physics alone (mjx.step x 10), same model
+      timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds ${WORLDS:-8192} \
+        --physics fast --bare --out "$OUT/env_throughput_bare.json" ;;
     encoder)
       # the full-iteration timing uses the fast PPO settings of the ppo-fast runs
       timeout "$limit" python3 benchmarks/encoder_bench.py --batch 4096 --ppo-envs 8192 --ppo-reps 3 \

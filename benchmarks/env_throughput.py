@@ -57,6 +57,41 @@ def measure(env, worlds: int, steps: int) -> dict:
             "nan_resets": int(out[1])}
 
 
+def measure_bare(env, worlds: int, steps: int) -> dict:
+    """The physics alone: ``n_substeps`` vmapped ``mjx.step`` calls of the env's model per control
+    step from the env's reset states, random controls, no observation, reward, NaN guard or
+    auto-reset. The gap to :func:`measure` is what the env wrapper costs."""
+    from mujoco import mjx
+
+    if not env.name.startswith("walker"):
+        raise SystemExit("--bare is for the walker (Cassie's substeps also run its PD law)")
+    m, n = env.mjx_model, env.config.n_substeps
+
+    def rollout(key):
+        k_reset, k_act = jax.random.split(key)
+        data = jax.vmap(env.reset)(jax.random.split(k_reset, worlds)).pipeline_state
+
+        def body(d, k):
+            d = d.replace(ctrl=jax.random.uniform(k, (worlds, env.action_size), minval=-1.0, maxval=1.0))
+            d = jax.lax.fori_loop(0, n, lambda _, x: jax.vmap(lambda y: mjx.step(m, y))(x), d)
+            return d, d.qpos[:, 0].mean()
+
+        d, r = jax.lax.scan(body, data, jax.random.split(k_act, steps))
+        return r.mean(), jnp.isnan(d.qpos).any(axis=-1).sum()
+
+    t = time.perf_counter()
+    compiled = jax.jit(rollout).lower(jax.random.PRNGKey(0)).compile()
+    compile_s = time.perf_counter() - t
+    best = float("inf")
+    for i in range(2):
+        t = time.perf_counter()
+        out = jax.block_until_ready(compiled(jax.random.PRNGKey(i + 1)))
+        best = min(best, time.perf_counter() - t)
+    return {"worlds": worlds, "steps": steps, "compile_s": compile_s, "run_s": best,
+            "steps_per_s": worlds * steps / best, "mean_reward": float("nan"),
+            "nan_resets": int(out[1])}
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="walker-walk")
@@ -65,6 +100,8 @@ def main():
     p.add_argument("--physics", default=None, help="comma-separated presets (walker: fast,reference)")
     p.add_argument("--stale-observations", action="store_true",
                    help="walker: skip the post-step kinematics pass (observations one physics step stale)")
+    p.add_argument("--bare", action="store_true",
+                   help="also time the physics alone (mjx.step x substeps, no env wrapper)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     presets = physics_presets(args.env)
@@ -81,6 +118,11 @@ def main():
                    **measure(env, w, args.steps)}
             rows.append(row)
             print(table([row], list(row)), flush=True)
+            if args.bare:
+                row = {"env": args.env, "physics": name, "observations": "bare mjx.step",
+                       **measure_bare(env, w, args.steps)}
+                rows.append(row)
+                print(table([row], list(row)), flush=True)
     info = device_info()
     info["peak_bytes"] = peak_bytes()
     write(args.out, {"info": info, "rows": rows})
