@@ -230,7 +230,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
                 save(iteration, state)
             _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
             metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
-            _update_bar(bar, n * steps_per_it, rows[-1], metrics_log.rows)
+            _update_bar(bar, n * steps_per_it, metrics_log.rows)
         if chunks_done and cfg.eval_envs and evaluated_at != iteration:
             # stopped early between evaluations: evaluate the final state too
             t_eval = time.time()
@@ -362,10 +362,13 @@ def _progress(total: int, initial: int, enabled: bool):
                 file=sys.stderr, desc="train")
 
 
-def _update_bar(bar, n: int, row: dict[str, Any], rows) -> None:
+def _update_bar(bar, n: int, rows) -> None:
     if bar is None:
         return
     bar.update(n)
     last_eval = next((r["eval/return"] for r in reversed(rows) if "eval/return" in r), float("nan"))
-    bar.set_postfix(ret=f"{row.get('train/episode_return', float('nan')):.1f}",
-                    eval=f"{last_eval:.1f}", refresh=False)
+    # the latest iteration in which training episodes ended (in the others none did: the
+    # metric's 0 there means nothing)
+    last_ret = next((r["train/episode_return"] for r in reversed(rows)
+                     if "train/episode_return" in r and r.get("train/episodes", 1) > 0), float("nan"))
+    bar.set_postfix(ret=f"{last_ret:.1f}", eval=f"{last_eval:.1f}", refresh=False)
