@@ -16,6 +16,10 @@ per-environment defaults those flags edit ('auto' picks a small config on a CPU-
 
 from __future__ import annotations
 
+import time
+
+_STARTED = time.time()  # before the heavy imports: a script run's clock includes them
+
 import argparse
 import dataclasses
 import os
@@ -94,7 +98,9 @@ def _pick_preset(algo_mod, env: str, preset: str):
     return algo_mod.preset(env, small=(preset == "cpu"))
 
 
-def main(argv=None) -> int:
+def main(argv=None, started_at: float | None = None) -> int:
+    """``started_at``: when the run's wall-clock starts (the script passes its process start,
+    so --max-minutes and the logged time_s include imports and setup); default now."""
     try:
         spec, run_dir, args = _setup(sys.argv[1:] if argv is None else argv)
     except (ValueError, FileNotFoundError) as e:  # bad names, fields or paths: say what is valid
@@ -104,7 +110,8 @@ def main(argv=None) -> int:
         driver.run(spec, run_dir, resume=bool(args.resume), resume_step=args.resume_step,
                    max_chunks=args.max_chunks, progress=not args.quiet,
                    devices=None if args.devices == 0 else args.devices,
-                   max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
+                   max_seconds=None if args.max_minutes is None else 60 * args.max_minutes,
+                   started_at=started_at)
     except KeyboardInterrupt:
         return 130
     except (driver.CheckpointError, driver.TrainingDiverged) as e:
@@ -149,4 +156,4 @@ def _setup(argv):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(started_at=_STARTED))

@@ -119,7 +119,7 @@ class TrainingDiverged(RuntimeError):
 
 def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | None = None,
         max_chunks: int | None = None, max_seconds: float | None = None, progress: bool = True,
-        devices: int | None = 1, log=print) -> Any:
+        devices: int | None = 1, log=print, started_at: float | None = None) -> Any:
     """Train (or resume) the run in ``run_dir``; returns the final stacked training state.
 
     ``max_chunks`` / ``max_seconds`` stop after that many chunks / that much wall-clock time
@@ -130,9 +130,10 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     before exiting. Metrics' ``time_s`` is wall-clock time of the run (compilation, evaluation
     and checkpointing included), summed over resumed sessions. ``devices`` > 1 (None: all local
     devices) shards the env batch over that many devices (rme_jax.sharding); the result is the
-    single-device result up to floating-point reassociation.
+    single-device result up to floating-point reassociation. ``started_at`` (a ``time.time()``)
+    is when this session's wall-clock starts (default: now); train.py passes its process start.
     """
-    start = time.time()
+    start = time.time() if started_at is None else started_at
     cfg = spec.algo_config
     env, trainer = build(spec)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))

@@ -147,3 +147,18 @@ def test_resume_from_the_portable_export_alone(tmp_path):
     from rme_jax.checkpoint import CheckpointError
     with pytest.raises(CheckpointError, match="no checkpoint"):
         driver.run(spec, run, resume=True, progress=False)
+
+
+def test_the_wall_clock_starts_when_the_caller_says(tmp_path):
+    """train.py passes its process start, so time_s and --max-minutes include imports and setup."""
+    import time
+
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 2)] + TINY_FLAGS
+    assert train.main(args, started_at=time.time() - 1000.0) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert rows and all(1000.0 <= r["time_s"] < 1000.0 + 600.0 for r in rows), rows
+    assert train.main(["--resume", run, "--quiet", "--steps", str(8 * 10 * 2 * 4),
+                       "--max-minutes", "10"], started_at=time.time() - 601.0) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2]  # no time was left: no chunk started
