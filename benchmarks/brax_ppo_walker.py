@@ -12,10 +12,13 @@ restores it for a single device.
 
 from __future__ import annotations
 
-import argparse
-import os
-import sys
 import time
+
+_STARTED = time.time()  # the clock starts at process start, imports included, as train.py's
+
+import argparse  # noqa: E402
+import os  # noqa: E402
+import sys  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -48,7 +51,7 @@ def main():
     args = p.parse_args()
     env = envs.make(args.env)
     curve = []
-    t0 = time.time()
+    t0 = _STARTED
 
     def progress(step, metrics):
         row = {"env_steps": int(step), "time_s": time.time() - t0,
