@@ -44,6 +44,11 @@ def measure(env, worlds: int, steps: int) -> dict:
         state, r = jax.lax.scan(body, state, jax.random.split(k_act, steps))
         return r.mean(), state.info["nan"].sum()
 
+    return _time_rollout(rollout, worlds, steps)
+
+
+def _time_rollout(rollout, worlds: int, steps: int, reward: bool = True) -> dict:
+    """Compile ``rollout(key) -> (mean reward, NaN count)`` apart, then time it twice (best)."""
     t = time.perf_counter()
     compiled = jax.jit(rollout).lower(jax.random.PRNGKey(0)).compile()
     compile_s = time.perf_counter() - t
@@ -53,8 +58,8 @@ def measure(env, worlds: int, steps: int) -> dict:
         out = jax.block_until_ready(compiled(jax.random.PRNGKey(i + 1)))
         best = min(best, time.perf_counter() - t)
     return {"worlds": worlds, "steps": steps, "compile_s": compile_s, "run_s": best,
-            "steps_per_s": worlds * steps / best, "mean_reward": float(out[0]),
-            "nan_resets": int(out[1])}
+            "steps_per_s": worlds * steps / best,
+            "mean_reward": float(out[0]) if reward else float("nan"), "nan_resets": int(out[1])}
 
 
 def measure_bare(env, worlds: int, steps: int) -> dict:
@@ -74,22 +79,12 @@ def measure_bare(env, worlds: int, steps: int) -> dict:
         def body(d, k):
             d = d.replace(ctrl=jax.random.uniform(k, (worlds, env.action_size), minval=-1.0, maxval=1.0))
             d = jax.lax.fori_loop(0, n, lambda _, x: jax.vmap(lambda y: mjx.step(m, y))(x), d)
-            return d, d.qpos[:, 0].mean()
+            return d, None
 
-        d, r = jax.lax.scan(body, data, jax.random.split(k_act, steps))
-        return r.mean(), jnp.isnan(d.qpos).any(axis=-1).sum()
+        d, _ = jax.lax.scan(body, data, jax.random.split(k_act, steps))
+        return jnp.zeros(()), jnp.isnan(d.qpos).any(axis=-1).sum()
 
-    t = time.perf_counter()
-    compiled = jax.jit(rollout).lower(jax.random.PRNGKey(0)).compile()
-    compile_s = time.perf_counter() - t
-    best = float("inf")
-    for i in range(2):
-        t = time.perf_counter()
-        out = jax.block_until_ready(compiled(jax.random.PRNGKey(i + 1)))
-        best = min(best, time.perf_counter() - t)
-    return {"worlds": worlds, "steps": steps, "compile_s": compile_s, "run_s": best,
-            "steps_per_s": worlds * steps / best, "mean_reward": float("nan"),
-            "nan_resets": int(out[1])}
+    return _time_rollout(rollout, worlds, steps, reward=False)
 
 
 def main():

@@ -11,7 +11,9 @@ state, normaliser, env and rollout state, replay, RNG, counters) as one pytree;
 ``run_chunk(state)`` advances it by ``cfg.chunk_iterations`` iterations inside one compiled
 ``lax.scan`` and returns per-iteration metrics; ``train(key)`` runs everything as one scan (so
 ``jax.vmap(trainer.train)(keys)`` trains several seeds in one program). Python only loops over
-chunks, for logs and checkpoints.
+chunks, for logs and checkpoints. A trainer may name ``transient_fields`` of its state (PPO:
+``("rollout",)``, the env states): the driver then also keeps a small ``portable/`` export
+without them, and a resume that finds only that export rebuilds them from ``init``.
 
 An :class:`Agent` acts for evaluation: ``act(params, obs, mask, carry, reset, key)`` maps a batch
 of raw observations and masks to actions, carrying recurrent or planner state; ``reset`` [B]
@@ -40,6 +42,7 @@ class Trainer(Protocol):
     agent: Agent
     env_steps_per_iteration: int  # agent steps summed over envs, per iteration
     num_iterations: int  # iterations in the whole run
+    # optional: transient_fields: tuple[str, ...], state fields a portable export leaves out
 
     def init(self, key: jax.Array) -> Any: ...
 

@@ -30,11 +30,11 @@ from rme_jax.runlog import MetricsLog, read_json, write_json_atomic
 from rme_jax.sensors import UnknownNameError
 
 ALGOS = {"ppo": "rme_jax.ppo", "tdmpc2": "rme_jax.tdmpc2"}
-# Fields that may change when a run is resumed (they do not change the network or the data).
 AGENT_DIR = "agent"  # per run: the latest agent export (rme_jax.failure_eval loads it)
 # per run, for trainers with transient state (PPO's env states): the latest training state
 # without it, small enough to copy to another machine and resume from there
 PORTABLE_DIR = "portable"
+# Fields that may change when a run is resumed (they do not change the network or the data).
 RESUMABLE_CHANGES = ("total_env_steps", "eval_every", "eval_envs", "checkpoint_every")
 
 
@@ -126,8 +126,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     (the run stays resumable), as an interruption would. Under ``max_seconds`` a chunk is only
     started when the last chunk's duration (and the last evaluation's) still fits, so the run
     ends inside its budget rather than one chunk after it; a run stopped early whose last chunk
-    was not evaluated is evaluated once more at the end (still inside the budget). Ctrl-C saves the last completed chunk
-    before exiting. Metrics' ``time_s`` is wall-clock time of the run (compilation, evaluation
+    was not evaluated is evaluated once more at the end (still inside the budget). Ctrl-C saves
+    the last completed chunk before exiting. Metrics' ``time_s`` is wall-clock time of the run (compilation, evaluation
     and checkpointing included), summed over resumed sessions. ``devices`` > 1 (None: all local
     devices) shards the env batch over that many devices (rme_jax.sharding); the result is the
     single-device result up to floating-point reassociation. ``started_at`` (a ``time.time()``)
@@ -186,8 +186,18 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         if portable is not None:
             portable.save(it, _portable(st, transient), dict(meta, kind="portable"))
 
-    evaluate = (_Evaluator(env, trainer, spec, state, background=shardings is None)
-                if cfg.eval_envs else None)
+    evaluator = (_Evaluator(env, trainer, spec, state, background=shardings is None)
+                 if cfg.eval_envs else None)
+
+    def evaluate(st, it) -> dict[str, Any]:
+        t_eval = time.time()
+        out = evaluator(st, it)
+        out["eval/seconds"] = time.time() - t_eval
+        return out
+
+    def publish() -> None:  # summary, CSV and curve from the rows so far
+        _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
+        metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
     chunk_fns: dict[int, Any] = {}
     total = trainer.num_iterations
     steps_per_it = trainer.env_steps_per_iteration
@@ -222,24 +232,17 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             last = iteration >= total
             chunk_s = time.time() - t_chunk
             if cfg.eval_envs and (last or (cfg.eval_every and chunks_done % cfg.eval_every == 0)):
-                t_eval = time.time()
                 rows[-1].update(evaluate(state, iteration))
-                eval_s = rows[-1]["eval/seconds"] = time.time() - t_eval
-                evaluated_at = iteration
+                eval_s, evaluated_at = rows[-1]["eval/seconds"], iteration
             metrics_log.append(rows)
             if last or chunks_done % spec.checkpoint_every == 0:
                 save(iteration, state)
-            _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
-            metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
+            publish()
             _update_bar(bar, n * steps_per_it, metrics_log.rows)
         if chunks_done and cfg.eval_envs and evaluated_at != iteration:
             # stopped early between evaluations: evaluate the final state too
-            t_eval = time.time()
-            final = evaluate(state, iteration)
-            final["eval/seconds"] = time.time() - t_eval
-            metrics_log.update_last(final)
-            _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
-            metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
+            metrics_log.update_last(evaluate(state, iteration))
+            publish()
         if chunks_done and ckpt.latest_step() != iteration:  # stopped early: keep the last chunk
             save(iteration, state)
     except KeyboardInterrupt:

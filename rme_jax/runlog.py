@@ -80,10 +80,14 @@ class MetricsLog:
         keep = [r for r in self.rows if r["iteration"] <= iteration]
         if len(keep) != len(self.rows):
             self.rows = keep
-            with open(self.jsonl + ".tmp", "w") as f:
-                for r in keep:
-                    f.write(json.dumps(r) + "\n")
-            os.replace(self.jsonl + ".tmp", self.jsonl)
+            self._rewrite()
+
+    def _rewrite(self) -> None:
+        """Write all rows to the JSONL atomically (a crash leaves the old file)."""
+        with open(self.jsonl + ".tmp", "w") as f:
+            for r in self.rows:
+                f.write(json.dumps(r) + "\n")
+        os.replace(self.jsonl + ".tmp", self.jsonl)
 
     def append(self, rows: list[dict[str, Any]]) -> None:
         with open(self.jsonl, "a") as f:
@@ -102,10 +106,7 @@ class MetricsLog:
         if not self.rows:
             raise ValueError("no row to update")
         self.rows[-1] = {**self.rows[-1], **fields}
-        with open(self.jsonl + ".tmp", "w") as f:
-            for r in self.rows:
-                f.write(json.dumps(r) + "\n")
-        os.replace(self.jsonl + ".tmp", self.jsonl)
+        self._rewrite()
         if self._tb is not None:
             for k, v in fields.items():
                 if _is_number(v):

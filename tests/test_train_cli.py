@@ -17,6 +17,15 @@ TINY_FLAGS = ["--num-envs", "8", "--unroll-length", "10", "--rollouts-per-iterat
               "--policy-hidden", "16", "--value-hidden", "16", "--eval-envs", "4", "--quiet"]
 
 
+def tiny_ppo(num_envs: int, unroll_length: int, iterations: int, chunk_iterations: int):
+    """A tiny RME-PPO config without evaluation: ``iterations`` iterations of 2 unrolls."""
+    return ppo.Config(total_env_steps=num_envs * unroll_length * 2 * iterations, num_envs=num_envs,
+                      unroll_length=unroll_length, rollouts_per_iteration=2, num_minibatches=2,
+                      update_epochs=1, chunk_iterations=chunk_iterations, eval_envs=0,
+                      encoder=EncoderConfig(kind="rme", d_model=16, num_heads=2, ff_dim=16, hidden=(16,)),
+                      policy_hidden=(16,), value_hidden=(16,))
+
+
 def test_cli_writes_a_complete_run_directory_and_resumes(tmp_path):
     run = str(tmp_path / "run")
     args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
@@ -57,11 +66,7 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
 
 def test_walker_run_resumed_equals_uninterrupted(tmp_path):
     """A tiny MJX walker run: finite metrics, checkpoints, and resume == uninterrupted."""
-    cfg = ppo.Config(total_env_steps=4 * 5 * 2 * 2, num_envs=4, unroll_length=5,
-                     rollouts_per_iteration=2, num_minibatches=2, update_epochs=1,
-                     chunk_iterations=1, eval_envs=0,
-                     encoder=EncoderConfig(kind="rme", d_model=16, num_heads=2, ff_dim=16, hidden=(16,)),
-                     policy_hidden=(16,), value_hidden=(16,))
+    cfg = tiny_ppo(num_envs=4, unroll_length=5, iterations=2, chunk_iterations=1)
     spec = driver.RunSpec(env="walker-walk", algo="ppo", algo_config=cfg)
     a = driver.run(spec, str(tmp_path / "a"), progress=False)
     b_dir = str(tmp_path / "b")
@@ -120,11 +125,7 @@ def test_resume_from_the_portable_export_alone(tmp_path):
     state) resumes from the portable export: learned state restored exactly, episodes afresh."""
     import shutil
 
-    cfg = ppo.Config(total_env_steps=8 * 10 * 2 * 4, num_envs=8, unroll_length=10,
-                     rollouts_per_iteration=2, num_minibatches=2, update_epochs=1,
-                     chunk_iterations=2, eval_envs=0,
-                     encoder=EncoderConfig(kind="rme", d_model=16, num_heads=2, ff_dim=16, hidden=(16,)),
-                     policy_hidden=(16,), value_hidden=(16,))
+    cfg = tiny_ppo(num_envs=8, unroll_length=10, iterations=4, chunk_iterations=2)
     spec = driver.RunSpec(env="probe-reach", algo="ppo", algo_config=cfg)
     run = str(tmp_path / "run")
     a = driver.run(spec, run, max_chunks=1, progress=False)
