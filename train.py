@@ -85,6 +85,13 @@ def _parse_env_sets(env_name: str, items: list[str]) -> dict:
         if key not in hints:
             raise SystemExit(f"unknown field {key!r} of {type(cfg).__name__}; valid: "
                              f"{', '.join(f.name for f in dataclasses.fields(cfg))}")
+        if key == "physics":  # a named solver preset of the env
+            presets = envs_lib.physics_presets(env_name)
+            if value not in presets:
+                raise SystemExit(f"unknown physics preset {value!r} for {env_name}; valid: "
+                                 f"{', '.join(presets) or '(none: this env has one setting)'}")
+            out[key] = presets[value]
+            continue
         out[key] = config_lib._parser_for(hints[key])(value)
     return out
 

@@ -47,9 +47,11 @@ def main():
     p.add_argument("--num-envs", type=int, default=2048)
     p.add_argument("--batch-size", type=int, default=1024)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--physics", default=None, help="a named solver preset of the env (default: the env's)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    env = envs.make(args.env)
+    env = envs.make(args.env, **({"physics": envs.physics_presets(args.env)[args.physics]}
+                                 if args.physics else {}))
     curve = []
     t0 = _STARTED
 

@@ -2,7 +2,7 @@
 # Runs a list of benchmark steps on the GPU device machine, each under its own time limit,
 # writing compact results to $OUT. Usage (from the repo root, on the device):
 #   bash benchmarks/device_session.sh STEP[:SECONDS] ...
-# Steps: throughput, throughput-stale, encoder, ppo / ppo-NAME, brax, fidelity, sweep, eval, tables,
+# Steps: throughput, throughput-stale, throughput-contacts, encoder, ppo / ppo-NAME, brax, fidelity, sweep, eval, tables,
 #        cassie-throughput, cassie / cassie-NAME, tdmpc2 / tdmpc2-NAME
 # The archive $OUT/results.tgz is rewritten after every step, so a call cut off by its limit
 # still returns the steps that finished.
@@ -90,6 +90,11 @@ for item in "$@"; do
     throughput-bare)  # the env against the physics alone (mjx.step x 10), same model
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds ${WORLDS:-8192} \
         --physics fast --bare --out "$OUT/env_throughput_bare.json" ;;
+    throughput-contacts)  # Playground's contact limit (fast4: 4 of 14 floor contacts) vs fast
+      timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds ${WORLDS:-1024,4096,8192} \
+        --physics fast4 --out "$OUT/env_throughput_fast4.json"
+      timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 8192 \
+        --physics fast --out "$OUT/env_throughput_fast.json" ;;
     encoder)
       # the full-iteration timing uses the fast PPO settings of the ppo-fast runs
       timeout "$limit" python3 benchmarks/encoder_bench.py --batch 4096 --ppo-envs 8192 --ppo-reps 3 \
@@ -116,7 +121,7 @@ for item in "$@"; do
       timeout "$limit" python3 benchmarks/failure_tables.py --out "$OUT/tables" "${args[@]}" ;;
     brax)
       timeout "$limit" python3 benchmarks/brax_ppo_walker.py --steps ${BRAX_STEPS:-60000000} --evals 20 \
-        --out "$OUT/brax_ppo.json" ;;
+        ${BRAX_FLAGS:-} --out "$OUT/brax_ppo.json" ;;
     fidelity)
       timeout "$limit" python3 benchmarks/solver_fidelity.py --episodes 1024 \
         $( [ -d $EVAL_RUN ] && echo --run $EVAL_RUN ) --out "$OUT/solver_fidelity.json" ;;

@@ -24,11 +24,7 @@ from benchmarks.common import device_info, peak_bytes, table, write  # noqa: E40
 
 
 def physics_presets(env_name: str) -> dict:
-    if env_name.startswith("walker"):
-        from envs.walker import PHYSICS_PRESETS
-
-        return PHYSICS_PRESETS
-    return {"default": None}
+    return envs.physics_presets(env_name) or {"default": None}
 
 
 def measure(env, worlds: int, steps: int) -> dict:

@@ -100,6 +100,16 @@ def layout(name: str):
     return LAYOUT
 
 
+def physics_presets(name: str) -> dict:
+    """Named solver settings of a registered environment (``--env-set physics=NAME``)."""
+    _entry(name)
+    if name.startswith("walker-"):
+        from envs.walker import PHYSICS_PRESETS
+
+        return dict(PHYSICS_PRESETS)
+    return {}
+
+
 def _fields(config) -> dict[str, Any]:
     return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
 

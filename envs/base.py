@@ -36,6 +36,12 @@ class PhysicsConfig:
     iterations: int | None = None
     ls_iterations: int | None = None
     eulerdamp: bool | None = None
+    # MJX's contact limits (custom numerics of the model, read by mjx's collision driver):
+    # keep only the ``max_contact_points`` deepest contacts of each contact dimension, and run
+    # at most ``max_geom_pairs`` geom pairs per collision function (planes are never culled).
+    # Fewer contacts = fewer constraint rows for the solver.
+    max_contact_points: int | None = None
+    max_geom_pairs: int | None = None
     impl: str = "jax"
 
 
@@ -47,7 +53,22 @@ class EnvConfig:
 
 
 def load_model(xml_path: str, physics: PhysicsConfig) -> mujoco.MjModel:
-    model = mujoco.MjModel.from_xml_path(xml_path)
+    limits = {"max_contact_points": physics.max_contact_points,
+              "max_geom_pairs": physics.max_geom_pairs}
+    if any(v is not None for v in limits.values()):
+        spec = mujoco.MjSpec.from_file(xml_path)
+        for name, value in limits.items():
+            if value is None:
+                continue
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+            if any(n.name == name for n in spec.numerics):
+                raise ValueError(f"{xml_path} already sets the numeric {name!r}")
+            numeric = spec.add_numeric()
+            numeric.name, numeric.data = name, [float(value)]
+        model = spec.compile()
+    else:
+        model = mujoco.MjModel.from_xml_path(xml_path)
     if physics.iterations is not None:
         model.opt.iterations = physics.iterations
     if physics.ls_iterations is not None:

@@ -50,11 +50,15 @@ TASKS = {
 
 # Solver settings. "reference" keeps MuJoCo's defaults (Newton, 100 iterations, 50 line-search
 # iterations, implicit joint damping), as dm_control runs the walker; "fast" is MuJoCo
-# Playground's walker setting (2 iterations, 5 line-search iterations, no Euler damping).
-# benchmarks/solver_fidelity.py compares the returns of the two (benchmarks/RESULTS.md).
+# Playground's walker solver setting (2 iterations, 5 line-search iterations, no Euler damping);
+# "fast4" adds Playground's contact limit: of the 14 capsule-floor contacts MJX computes, only
+# the 4 deepest enter the solver (a walking walker touches the floor with its two feet, two
+# contacts each). benchmarks/solver_fidelity.py compares the returns (benchmarks/RESULTS.md).
 PHYSICS_PRESETS = {
     "reference": PhysicsConfig(),
     "fast": PhysicsConfig(iterations=2, ls_iterations=5, eulerdamp=False),
+    "fast4": PhysicsConfig(iterations=2, ls_iterations=5, eulerdamp=False,
+                           max_contact_points=4, max_geom_pairs=4),
 }
 
 

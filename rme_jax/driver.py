@@ -59,7 +59,8 @@ class RunSpec:
     def to_json(self) -> dict[str, Any]:
         return {"env": self.env, "algo": self.algo, "seed": self.seed,
                 "num_seeds": self.num_seeds, "checkpoint_every": self.checkpoint_every,
-                "env_overrides": self.env_overrides,
+                "env_overrides": {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+                                  for k, v in self.env_overrides.items()},
                 "algo_config": config_lib.to_dict(self.algo_config)}
 
     @classmethod

@@ -163,3 +163,17 @@ def test_the_wall_clock_starts_when_the_caller_says(tmp_path):
                        "--max-minutes", "10"], started_at=time.time() - 601.0) == 0
     rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
     assert [r["iteration"] for r in rows] == [1, 2]  # no time was left: no chunk started
+
+
+def test_env_set_physics_takes_a_named_preset():
+    from envs.walker import PHYSICS_PRESETS
+
+    assert train._parse_env_sets("walker-walk", ["physics=fast4", "episode_length=500"]) == \
+        {"physics": PHYSICS_PRESETS["fast4"], "episode_length": 500}
+    with pytest.raises(SystemExit, match="unknown physics preset 'turbo' for walker-walk; valid: reference, fast, fast4"):
+        train._parse_env_sets("walker-walk", ["physics=turbo"])
+    # the run directory's config.json keeps it, and a resume rebuilds the same env config
+    spec = driver.RunSpec(env="walker-walk", algo="ppo", algo_config=ppo.Config(),
+                          env_overrides={"physics": PHYSICS_PRESETS["fast4"]})
+    again = driver.RunSpec.from_json(json.loads(json.dumps(spec.to_json())))
+    assert driver._env_overrides("walker-walk", again.env_overrides) == {"physics": PHYSICS_PRESETS["fast4"]}

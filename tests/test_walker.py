@@ -10,6 +10,7 @@ Tolerances, and why:
   agree within 4 standard errors.
 """
 
+import dataclasses
 import numpy as np
 import pytest
 import jax
@@ -129,10 +130,29 @@ def test_trajectories_match_dm_control_from_identical_starts(env, fns):
         np.testing.assert_allclose(np.asarray(state.reward), [x.reward for x in ts], atol=1e-4)
 
 
-@pytest.mark.parametrize("physics", ["reference", "fast"])
+@pytest.fixture(scope="module")
+def fast4():
+    """The capped solver with Playground's contact limit (4 of 14 floor contacts kept)."""
+    env = envs.make("walker-walk", physics=PHYSICS_PRESETS["fast4"])
+    return env, _fns(env)
+
+
+def test_contact_limit_reaches_the_solver(fast, fast4):
+    from mujoco.mjx._src.collision_driver import make_condim
+
+    assert len(make_condim(fast[0].mj_model)) == 14  # 7 capsules x 2 floor contacts
+    assert len(make_condim(fast4[0].mj_model)) == 4
+    state = fast4[1]["reset"](jax.random.split(jax.random.PRNGKey(0), B))
+    state = fast4[1]["step"](state, jnp.zeros((B, 6)))
+    assert state.pipeline_state._impl.contact.dist.shape == (B, 4)
+    with pytest.raises(ValueError, match="max_contact_points must be >= 1"):
+        envs.make("walker-walk", physics=dataclasses.replace(PHYSICS_PRESETS["fast4"], max_contact_points=0))
+
+
+@pytest.mark.parametrize("physics", ["reference", "fast", "fast4"])
 def test_return_statistics_match_dm_control(request, physics):
     env, fns = (request.getfixturevalue("env"), request.getfixturevalue("fns")) \
-        if physics == "reference" else request.getfixturevalue("fast")
+        if physics == "reference" else request.getfixturevalue(physics)
     n, steps = 16, 200
     rng = np.random.RandomState(1)
     actions = rng.uniform(-1, 1, (steps, n, 6)).astype(np.float32)
