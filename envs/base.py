@@ -82,8 +82,16 @@ def load_model(xml_path: str, physics: PhysicsConfig) -> mujoco.MjModel:
     return model
 
 
+# MuJoCo's own bound for a diverged simulation (mjMAXVAL, used by mj_checkPos / mj_checkVel):
+# a state beyond it is as broken as a NaN one. Huge finite values matter too: squared in the
+# observation normaliser's variance they overflow float32 (|x| > 1.8e19 -> inf).
+MAX_STATE_VALUE = 1e10
+
+
 def state_is_finite(data: mjx.Data) -> jax.Array:
-    return jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
+    """False where qpos or qvel holds a NaN, an inf or a magnitude above MuJoCo's mjMAXVAL."""
+    ok = lambda x: (jnp.abs(x) <= MAX_STATE_VALUE).all()  # NaN compares False
+    return ok(data.qpos) & ok(data.qvel)
 
 
 def nan_guard(finite, obs, reward, terminated, metrics):

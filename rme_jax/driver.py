@@ -12,6 +12,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import importlib
+import json
 import os
 import sys
 import time
@@ -223,9 +224,14 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             new_state, metrics = chunk_fns[n](state)
             metrics = jax.device_get(metrics)
             if not all(np.isfinite(v).all() for k, v in metrics.items() if k.startswith("loss/")):
+                # the chunk's metrics go to diverged.jsonl (not metrics.jsonl: its state is dropped)
+                with open(os.path.join(run_dir, "diverged.jsonl"), "a") as f:
+                    for row in _rows(metrics, iteration, steps_per_it, elapsed()):
+                        f.write(json.dumps(row, allow_nan=True) + "\n")
                 raise TrainingDiverged(
-                    f"non-finite losses in iterations {iteration}..{iteration + n}; the last good "
-                    f"checkpoint is kept in {ckpt.directory} (step {ckpt.latest_step()})")
+                    f"non-finite losses in iterations {iteration + 1}..{iteration + n}; the last good "
+                    f"checkpoint is kept in {ckpt.directory} (step {ckpt.latest_step()}); the "
+                    f"chunk's metrics are in diverged.jsonl")
             state = new_state
             rows = _rows(metrics, iteration, steps_per_it, elapsed())
             iteration += n

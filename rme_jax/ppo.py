@@ -152,8 +152,12 @@ def compute_gae(rewards, values, next_values, terminated, done, discount, lam):
 
 
 def ppo_policy_loss(log_prob, old_log_prob, advantages, clip_eps):
-    """Clipped surrogate, -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)), r = exp(lp - lp_old)."""
-    ratio = jnp.exp(log_prob - old_log_prob)
+    """Clipped surrogate, -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)), r = exp(lp - lp_old).
+
+    The log-ratio is clamped to +-20 before exp (r within [2e-9, 5e8]): such samples sit far
+    outside the clip range either way, and an overflow to inf would turn the loss and gradient
+    into NaN (inf x 0)."""
+    ratio = jnp.exp(jnp.clip(log_prob - old_log_prob, -20.0, 20.0))
     unclipped = ratio * advantages
     clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages
     return -jnp.mean(jnp.minimum(unclipped, clipped)), ratio
@@ -191,8 +195,12 @@ class PPOTrainer:
                            lstm_size=cfg.lstm_size)
         self.critic = Critic(cfg.value_hidden)
         self.agent = PPOAgent(self.actor, cfg.normalize_observations)
-        self.optimizer = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
-                                     optax.adam(cfg.learning_rate))
+        # A minibatch whose gradient is not finite is skipped (params and Adam moments kept) and
+        # counted in train/skipped_updates; only when a whole iteration's worth of updates in a
+        # row fails do the NaNs go through, and the driver then stops at the last good checkpoint.
+        self.optimizer = optax.apply_if_finite(
+            optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate)),
+            max_consecutive_errors=cfg.num_minibatches * cfg.update_epochs)
         self.env_steps_per_iteration = cfg.env_steps_per_iteration
         self.num_iterations = cfg.num_iterations
         self._reset = jax.vmap(env.reset)
@@ -360,7 +368,13 @@ class PPOTrainer:
             epoch, (ts.params, ts.opt_state), jax.random.split(k_update, cfg.update_epochs))
 
         count = finished["count"].sum()
-        metrics = {k: v.mean() for k, v in losses.items()}
+        # Loss means over the minibatches with a finite gradient (the others were skipped by
+        # apply_if_finite); NaN when there was none, which the driver treats as divergence.
+        ok = jnp.isfinite(losses["grad_norm"])
+        metrics = {k: jnp.sum(jnp.where(ok, v, 0.0)) / jnp.where(ok.any(), ok.sum(), jnp.nan)
+                   for k, v in losses.items()}
+        metrics["train/skipped_updates"] = (opt_state.total_notfinite
+                                            - ts.opt_state.total_notfinite).astype(jnp.float32)
         metrics.update({k: v.mean() for k, v in step_metrics.items()})
         metrics.update({
             "train/episode_return": finished["return"].sum() / jnp.maximum(count, 1.0),

@@ -47,6 +47,30 @@ def test_ppo_policy_loss_hand_worked():
     assert float(loss) == pytest.approx(-1.4 / 3, rel=1e-6)
 
 
+def test_an_extreme_ratio_gives_a_finite_loss_and_gradient():
+    # log-ratio 100 overflows exp in float32; clamped at 20 the sample is simply clipped
+    f = lambda lp: ppo.ppo_policy_loss(lp, jnp.zeros(2), jnp.array([-1.0, 1.0]), 0.2)[0]
+    lp = jnp.array([100.0, 0.0])
+    assert np.isfinite(float(f(lp))) and np.isfinite(np.asarray(jax.grad(f)(lp))).all()
+    assert float(f(lp)) == pytest.approx(-(-math.exp(20.0) + 1.0) / 2, rel=1e-5)
+
+
+def test_a_non_finite_minibatch_gradient_is_skipped_and_counted():
+    trainer = ppo.make_train(dataclasses.replace(PROBE_CFG, num_minibatches=2, update_epochs=1),
+                             envs.make("probe-reach"))
+    params = {"w": jnp.ones(3)}
+    opt = trainer.optimizer.init(params)
+    upd, opt = trainer.optimizer.update({"w": jnp.array([1.0, jnp.nan, 0.0])}, opt, params)
+    np.testing.assert_array_equal(upd["w"], np.zeros(3))
+    assert int(opt.total_notfinite) == 1
+    upd, opt = trainer.optimizer.update({"w": jnp.ones(3)}, opt, params)
+    assert np.all(np.asarray(upd["w"]) < 0) and int(opt.notfinite_count) == 0
+    # a whole iteration's worth (2 x 1) in a row lets the NaN through, so the driver stops the run
+    for _ in range(3):
+        upd, opt = trainer.optimizer.update({"w": jnp.full(3, jnp.nan)}, opt, params)
+    assert np.isnan(np.asarray(upd["w"])).all()
+
+
 def test_tanh_gaussian_density_by_hand():
     u, loc, scale = 0.3, 0.1, 0.5
     normal = math.exp(-0.5 * ((u - loc) / scale) ** 2) / (scale * math.sqrt(2 * math.pi))

@@ -177,3 +177,22 @@ def test_env_set_physics_takes_a_named_preset():
                           env_overrides={"physics": PHYSICS_PRESETS["fast4"]})
     again = driver.RunSpec.from_json(json.loads(json.dumps(spec.to_json())))
     assert driver._env_overrides("walker-walk", again.env_overrides) == {"physics": PHYSICS_PRESETS["fast4"]}
+
+
+def test_a_diverged_run_stops_with_its_last_good_checkpoint_and_says_why(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 4)] + TINY_FLAGS
+    assert train.main(args + ["--max-chunks", "1"]) == 0  # iterations 1-2, checkpointed
+    # a learning rate of 1e30 sends the parameters to inf: every gradient is then NaN, the
+    # skipped updates pile up past one iteration's worth, and the NaNs reach the losses
+    with open(os.path.join(run, "config.json")) as f:
+        cfg = json.load(f)
+    cfg["algo_config"]["learning_rate"] = 1e30
+    with open(os.path.join(run, "config.json"), "w") as f:
+        json.dump(cfg, f)
+    assert train.main(["--resume", run, "--quiet"]) != 0
+    assert "non-finite losses in iterations 3..4" in capsys.readouterr().err
+    assert Checkpointed(run) == [2]
+    rows = [json.loads(line) for line in open(os.path.join(run, "diverged.jsonl"))]
+    assert [r["iteration"] for r in rows] == [3, 4]
+    assert not np.isfinite(rows[-1]["loss/policy"]) and rows[0]["train/skipped_updates"] > 0

@@ -196,10 +196,11 @@ def test_step_runs_finite_and_limits_time(fast):
     np.testing.assert_array_equal(state.info["truncation"], np.ones(B))
 
 
-def test_simulator_nan_ends_the_episode_safely(fast):
+@pytest.mark.parametrize("bad_value", [np.nan, 1e12])  # NaN, or beyond MuJoCo's mjMAXVAL
+def test_simulator_nan_ends_the_episode_safely(fast, bad_value):
     env, fns = fast
     state = fns["reset"](jax.random.split(jax.random.PRNGKey(0), B))
-    bad = state.pipeline_state.qvel.at[1, 4].set(jnp.nan)
+    bad = state.pipeline_state.qvel.at[1, 4].set(bad_value)
     state = state.replace(pipeline_state=state.pipeline_state.replace(qvel=bad))
     nxt = fns["step"](state, jnp.zeros((B, 6)))
     assert np.isfinite(np.asarray(nxt.obs)).all() and np.isfinite(np.asarray(nxt.reward)).all()
