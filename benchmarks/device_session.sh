@@ -123,7 +123,7 @@ for item in "$@"; do
       timeout "$limit" python3 benchmarks/brax_ppo_walker.py --steps ${BRAX_STEPS:-60000000} --evals 20 \
         ${BRAX_FLAGS:-} --out "$OUT/brax_ppo.json" ;;
     fidelity)
-      timeout "$limit" python3 benchmarks/solver_fidelity.py --episodes 1024 \
+      timeout "$limit" python3 benchmarks/solver_fidelity.py --episodes ${FIDELITY_EPISODES:-1024} --presets ${FIDELITY_PRESETS:-reference,fast} \
         $( [ -d $EVAL_RUN ] && echo --run $EVAL_RUN ) --out "$OUT/solver_fidelity.json" ;;
     sweep)
       timeout "$limit" python3 benchmarks/sweep_speed.py --env walker-walk \

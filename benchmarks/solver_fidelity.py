@@ -42,17 +42,13 @@ def open_loop_returns(env, episodes: int, steps: int, key) -> np.ndarray:
 
 
 def closed_loop_returns(env, run_dir: str, episodes: int, key) -> np.ndarray:
-    from rme_jax import driver
-    from rme_jax.checkpoint import Checkpointer
+    """Returns of the run's first trained policy acting in ``env`` (any physics preset)."""
     from rme_jax.evaluation import make_evaluator
+    from rme_jax.failure_eval import load_run
 
-    spec = driver.load_spec(run_dir)
-    _, trainer = driver.build(spec)
-    like = jax.eval_shape(jax.vmap(trainer.init), jax.random.split(jax.random.PRNGKey(0), spec.num_seeds))
-    state, _ = Checkpointer(os.path.join(run_dir, "checkpoints")).restore(like)
-    params = jax.tree.map(lambda x: x[0], jax.vmap(trainer.agent_params)(state))
-    evaluate = jax.jit(make_evaluator(env, trainer.agent, episodes))
-    return np.asarray(evaluate(params, jnp.ones(env.layout.num_droppable), key)["return"])
+    run = load_run(run_dir)  # the agent export or the full checkpoint, checked against config.json
+    evaluate = jax.jit(make_evaluator(env, run.agent, episodes))
+    return np.asarray(evaluate(run.policy(0), jnp.ones(env.layout.num_droppable), key)["return"])
 
 
 def welch_t(a, b) -> float:
