@@ -50,8 +50,10 @@ def main():
     p.add_argument("--physics", default=None, help="a named solver preset of the env (default: the env's)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    env = envs.make(args.env, **({"physics": envs.physics_presets(args.env)[args.physics]}
-                                 if args.physics else {}))
+    # brax's EpisodeWrapper owns the 1,000-step limit (runs before 2026-12-16 left the env's own
+    # limit on as well, which brax's auto-reset does not reset: see envs.make_for_brax_training)
+    env = envs.make_for_brax_training(
+        args.env, **({"physics": envs.physics_presets(args.env)[args.physics]} if args.physics else {}))
     curve = []
     t0 = _STARTED
 

@@ -81,15 +81,15 @@ for item in "$@"; do
   case $step in
     throughput)
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 1024,4096,8192 \
-        --physics fast --out "$OUT/env_throughput.json"
+        --physics fast4 --out "$OUT/env_throughput.json"
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 8192 \
-        --physics reference --out "$OUT/env_throughput_reference.json" ;;
+        --physics fast,reference --out "$OUT/env_throughput_reference.json" ;;
     throughput-stale)
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds 8192 \
-        --physics fast --stale-observations --out "$OUT/env_throughput_stale.json" ;;
+        --physics fast4 --stale-observations --out "$OUT/env_throughput_stale.json" ;;
     throughput-bare)  # the env against the physics alone (mjx.step x 10), same model
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds ${WORLDS:-8192} \
-        --physics fast --bare --out "$OUT/env_throughput_bare.json" ;;
+        --physics fast4 --bare --out "$OUT/env_throughput_bare.json" ;;
     throughput-contacts)  # Playground's contact limit (fast4: 4 of 14 floor contacts) vs fast
       timeout "$limit" python3 benchmarks/env_throughput.py --env walker-walk --worlds ${WORLDS:-1024,4096,8192} \
         --physics fast4 --out "$OUT/env_throughput_fast4.json"
@@ -123,7 +123,7 @@ for item in "$@"; do
       timeout "$limit" python3 benchmarks/brax_ppo_walker.py --steps ${BRAX_STEPS:-60000000} --evals 20 \
         ${BRAX_FLAGS:-} --out "$OUT/brax_ppo.json" ;;
     fidelity)
-      timeout "$limit" python3 benchmarks/solver_fidelity.py --episodes ${FIDELITY_EPISODES:-1024} --presets ${FIDELITY_PRESETS:-reference,fast} \
+      timeout "$limit" python3 benchmarks/solver_fidelity.py --episodes ${FIDELITY_EPISODES:-1024} --presets ${FIDELITY_PRESETS:-reference,fast,fast4} \
         $( [ -d $EVAL_RUN ] && echo --run $EVAL_RUN ) --out "$OUT/solver_fidelity.json" ;;
     sweep)
       timeout "$limit" python3 benchmarks/sweep_speed.py --env walker-walk \

@@ -61,7 +61,7 @@ def main():
     p.add_argument("--env", default="walker-walk")
     p.add_argument("--episodes", type=int, default=256)
     p.add_argument("--steps", type=int, default=1000, help="open-loop episode length")
-    p.add_argument("--presets", default="reference,fast")
+    p.add_argument("--presets", default="reference,fast,fast4")
     p.add_argument("--run", default=None, help="run directory of a trained policy (closed loop)")
     p.add_argument("--out", default=None)
     args = p.parse_args()

@@ -100,6 +100,21 @@ def layout(name: str):
     return LAYOUT
 
 
+# Episode length given to an env whose time limit brax's training wrappers own (see below).
+NO_TIME_LIMIT = 2**30
+
+
+def make_for_brax_training(name: str, **overrides):
+    """An env for brax's own trainers (``brax.envs.training.wrap``: EpisodeWrapper's time limit,
+    AutoResetWrapper). brax's auto-reset restores only the pipeline state and observation, not
+    this env's own step counter (``info['t']``): with the env's time limit left on, once the first
+    episode ends every later step is "truncated" and reset, and brax trains on first steps only.
+    So the env's limit is switched off here and brax's ``episode_length`` is the only one."""
+    if "episode_length" in overrides:
+        raise ValueError("give the episode length to brax's trainer (episode_length=...), not the env")
+    return make(name, episode_length=NO_TIME_LIMIT, **overrides)
+
+
 def physics_presets(name: str) -> dict:
     """Named solver settings of a registered environment (``--env-set physics=NAME``)."""
     _entry(name)

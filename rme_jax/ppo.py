@@ -88,6 +88,12 @@ def preset(env_name: str, small: bool = False) -> Config:
                      rollouts_per_iteration=4, num_minibatches=16, update_epochs=4,
                      discount=0.99, learning_rate=3e-4, entropy_cost=1e-3, reward_scaling=1.0,
                      clip_eps=0.2, lstm_size=128, policy_hidden=(128,), chunk_iterations=10)
+    elif env_name.startswith("walker-"):
+        # Playground's losses and rates, with 4x the envs and 1/8 of the gradient steps per env
+        # step: walker-walk reached eval return 933.7 at 31.5M env steps, 166.8 s after process
+        # start, on one H200 (benchmarks/RESULTS.md, 2026-12-16).
+        cfg = Config(num_envs=8192, unroll_length=20, rollouts_per_iteration=2, num_minibatches=16,
+                     update_epochs=4, chunk_iterations=8, eval_every=3)
     else:
         cfg = Config()
     if small:

@@ -49,9 +49,8 @@ def fns(env):
 
 @pytest.fixture(scope="module")
 def fast():
-    """The default (capped-solver) walker and its compiled functions."""
-    env = envs.make("walker-walk")
-    assert env.config.physics == PHYSICS_PRESETS["fast"]
+    """The capped-solver walker with all 14 floor contacts and its compiled functions."""
+    env = envs.make("walker-walk", physics=PHYSICS_PRESETS["fast"])
     return env, _fns(env)
 
 
@@ -132,8 +131,9 @@ def test_trajectories_match_dm_control_from_identical_starts(env, fns):
 
 @pytest.fixture(scope="module")
 def fast4():
-    """The capped solver with Playground's contact limit (4 of 14 floor contacts kept)."""
-    env = envs.make("walker-walk", physics=PHYSICS_PRESETS["fast4"])
+    """The default walker: capped solver and Playground's contact limit (4 of 14 floor contacts)."""
+    env = envs.make("walker-walk")
+    assert env.config.physics == PHYSICS_PRESETS["fast4"]
     return env, _fns(env)
 
 
@@ -237,3 +237,26 @@ def test_reset_without_a_full_forward_gives_the_same_episode(fast):
         np.testing.assert_array_equal(np.asarray(state.obs), np.asarray(other.obs))
         np.testing.assert_array_equal(np.asarray(state.reward), np.asarray(other.reward))
     assert np.abs(np.asarray(state.pipeline_state.qvel)).max() > 0.1  # the walker did move
+
+
+def test_brax_training_wrappers_see_whole_episodes():
+    """brax's own trainers wrap the env (EpisodeWrapper + AutoResetWrapper); its auto-reset
+    restores pipeline state and observation only. The env made for it leaves the time limit to
+    brax, so every episode runs its full length; the env's own limit would truncate every step
+    after the first episode (what the brax baseline runs before 2026-12-16 trained on)."""
+    from brax.envs.wrappers.training import wrap
+
+    def done_steps(env):
+        wrapped = wrap(env, episode_length=4, action_repeat=1)
+        state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+        step = jax.jit(wrapped.step)
+        out = []
+        for t in range(10):
+            state = step(state, jnp.zeros((2, 6)))
+            out.append(int(state.done[0]))
+        return out
+
+    assert done_steps(envs.make_for_brax_training("walker-walk")) == [0, 0, 0, 1, 0, 0, 0, 1, 0, 0]
+    assert done_steps(envs.make("walker-walk", episode_length=4)) == [0, 0, 0, 1, 1, 1, 1, 1, 1, 1]
+    with pytest.raises(ValueError, match="give the episode length to brax"):
+        envs.make_for_brax_training("walker-walk", episode_length=4)
