@@ -60,7 +60,8 @@ class LoadedRun:
         cfg = self.spec.algo_config
         enc = getattr(getattr(cfg, "encoder", None), "kind", "?")
         drop = "" if getattr(cfg, "dropout", True) else " w/o dropout"
-        return f"{self.spec.algo}-{enc}{drop}"
+        impute = f" + in-loop imputer {cfg.impute}" if getattr(cfg, "impute", "") else ""
+        return f"{self.spec.algo}-{enc}{drop}{impute}"
 
 
 def load_run(run_dir: str | None = None, step: int | None = None, env: str | None = None) -> LoadedRun:

@@ -386,6 +386,31 @@ def load_imputer(path: str, layout: SensorLayout, env: str | None = None):
 
 
 # --- deployment --------------------------------------------------------------------------------
+def fill_step(imputer: Imputer, params, history, obs, mask, reset):
+    """One step of imputation at deployment (and in PPO's training loop, ``ppo.Config.impute``).
+
+    history [B, H, O]: the observations seen so far (failed entries zeroed), oldest first; obs
+    [B, O] the true observation; mask [B, K]; reset [B] bool: obs starts an episode (the window
+    is then filled with it). -> (new history, the observation with failed entries imputed)."""
+    keep = imputer.layout.expand(mask)
+    seen = obs * keep
+    history = jnp.concatenate([history[:, 1:], seen[:, None]], axis=1)
+    history = jnp.where(reset[:, None, None], jnp.broadcast_to(seen[:, None], history.shape), history)
+    predicted = imputer.predict(params, history, mask)
+    return history, jnp.where(keep > 0.5, obs, predicted)
+
+
+def parse_imputer(spec: str, **overrides) -> ImputerConfig:
+    """'ARCH:H' (e.g. 'mlp:10', 'lstm:10'; H defaults to 10) -> ImputerConfig."""
+    arch, _, hist = spec.partition(":")
+    try:
+        history = int(hist or 10)
+    except ValueError:
+        raise ValueError(f"imputer {spec!r}: the history after ':' must be an integer") from None
+    return ImputerConfig(arch=arch, history=history, **overrides)
+
+
+
 @struct.dataclass
 class ImputingCarry:
     policy: Any  # the base agent's carry
@@ -410,12 +435,7 @@ class ImputingAgent:
                              filled=jnp.zeros((num_envs, obs_size)))
 
     def act(self, params, obs, mask, carry: ImputingCarry, reset, key, deterministic: bool = True):
-        keep = self.layout.expand(mask)
-        seen = obs * keep
-        history = jnp.concatenate([carry.history[:, 1:], seen[:, None]], axis=1)
-        history = jnp.where(reset[:, None, None], jnp.broadcast_to(seen[:, None], history.shape), history)
-        predicted = self.imputer.predict(params["imputer"], history, mask)
-        filled = jnp.where(keep > 0.5, obs, predicted)
+        history, filled = fill_step(self.imputer, params["imputer"], carry.history, obs, mask, reset)
         action, policy = self.agent.act(params["policy"], filled, jnp.ones_like(mask), carry.policy,
                                         reset, key, deterministic)
         return action, ImputingCarry(policy=policy, history=history, filled=filled)

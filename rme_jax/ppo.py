@@ -27,6 +27,7 @@ import optax
 from brax.training.acme import running_statistics, specs
 from flax import struct
 
+from rme_jax import imputation
 from rme_jax import masks as masks_lib
 from rme_jax import sharding
 from rme_jax.config import field
@@ -65,6 +66,11 @@ class Config:
     dropout_p: float = field(0.5, "drop probability of each sensor in the chosen subset")
     eval_envs: int = field(128, "environments per evaluation (0: no evaluation)")
     eval_every: int = field(1, "evaluate every this many chunks (0: only at the end)")
+    impute: str = field("", "learned imputation inside the training loop (paper Sec. 8.10 b): '' "
+                            "off, or ARCH:H (mlp:10, mlp:50, lstm:10): an imputer trained "
+                            "alongside the policy fills the failed sensors from the last H "
+                            "observations; the policy gets the filled observation and an all-ones mask")
+    impute_lr: float = field(1e-4, "Adam learning rate of the in-loop imputer")
 
     @property
     def env_steps_per_iteration(self) -> int:
@@ -75,6 +81,8 @@ class Config:
         return max(1, -(-self.total_env_steps // self.env_steps_per_iteration))
 
     def __post_init__(self):
+        if self.impute:
+            imputation.parse_imputer(self.impute)  # raises on a bad spec
         seqs = self.num_envs * self.rollouts_per_iteration
         if seqs % self.num_minibatches:
             raise ValueError(f"num_envs * rollouts_per_iteration = {seqs} is not divisible by "
@@ -112,6 +120,7 @@ class RolloutState:
     carry: Any  # LSTM carry [B, ...] or ()
     episode_return: jax.Array  # [B] undiscounted return so far
     episode_length: jax.Array  # [B]
+    history: Any = None  # in-loop imputation: [B, H, O] observations seen (failed entries zeroed)
 
 
 @struct.dataclass
@@ -122,6 +131,8 @@ class TrainState:
     rollout: RolloutState
     key: jax.Array
     iteration: jax.Array
+    imputer: Any = None  # in-loop imputation: the imputer network's params
+    imputer_opt: Any = None
 
 
 @struct.dataclass
@@ -136,6 +147,8 @@ class Transition:
     terminated: jax.Array  # episode ended by the task (no bootstrap)
     done: jax.Array  # terminated or truncated (GAE does not cross it)
     nan: jax.Array  # the step blew up in the simulator
+    policy_obs: Any = None  # in-loop imputation: what the policy was given (imputed where failed)
+    window: Any = None  # in-loop imputation: the imputer's input window [.., H, O]
 
 
 # --- pure math ---------------------------------------------------------------------------------
@@ -201,6 +214,13 @@ class PPOTrainer:
                            lstm_size=cfg.lstm_size)
         self.critic = Critic(cfg.value_hidden)
         self.agent = PPOAgent(self.actor, cfg.normalize_observations)
+        self.imputer = None
+        if cfg.impute:
+            self.imputer = imputation.Imputer(self.layout, imputation.parse_imputer(cfg.impute))
+            self.imputer_optimizer = optax.apply_if_finite(optax.adam(cfg.impute_lr),
+                                                           max_consecutive_errors=cfg.num_minibatches)
+            # acting (evaluation, eval.py) goes through the same fill as the training rollouts
+            self.agent = imputation.ImputingAgent(self.agent, self.imputer)
         # A minibatch whose gradient is not finite is skipped (params and Adam moments kept) and
         # counted in train/skipped_updates; only when a whole iteration's worth of updates in a
         # row fails do the NaNs go through, and the driver then stops at the last good checkpoint.
@@ -235,7 +255,15 @@ class PPOTrainer:
                                             self.cfg.dropout)
 
     def agent_params(self, state: TrainState):
-        return {"actor": state.params["actor"], "normalizer": state.normalizer}
+        params = {"actor": state.params["actor"], "normalizer": state.normalizer}
+        if self.imputer is None:
+            return params
+        return {"policy": params, "imputer": self._imputer_params(state.imputer, state.normalizer)}
+
+    @staticmethod
+    def _imputer_params(net, normalizer):
+        """The imputer works in the units of the policy's observation normaliser."""
+        return {"net": net, "mean": normalizer.mean, "std": normalizer.std}
 
     def iteration(self, state: TrainState):
         return state.iteration
@@ -256,15 +284,33 @@ class PPOTrainer:
                                carry=carry, episode_return=jnp.zeros((n,)),
                                episode_length=jnp.zeros((n,)))
         normalizer = running_statistics.init_state(specs.Array((self.layout.obs_size,), jnp.float32))
+        imputer = imputer_opt = None
+        if self.imputer is not None:
+            key, k_imp = jax.random.split(key)
+            hist = self.imputer.cfg.history
+            imputer = self.imputer.net.init(k_imp, jnp.zeros((1, hist, self.layout.obs_size)),
+                                            jnp.ones((1, self.layout.num_droppable)))
+            imputer_opt = self.imputer_optimizer.init(imputer)
+            rollout = rollout.replace(history=jnp.zeros((n, hist, self.layout.obs_size)))
         return TrainState(params=params, opt_state=self.optimizer.init(params),
                           normalizer=normalizer, rollout=rollout, key=key,
-                          iteration=jnp.zeros((), jnp.int32))
+                          iteration=jnp.zeros((), jnp.int32), imputer=imputer, imputer_opt=imputer_opt)
 
     # --- acting ------------------------------------------------------------------------------
-    def _env_step(self, params, normalizer, reset_pool, rs: RolloutState, key):
+    def _policy_input(self, imputer, normalizer, rs: RolloutState):
+        """-> (observation and mask the policy is given, new imputation history)."""
         obs = rs.env_state.obs
-        obs_n = self._normalize(normalizer, obs)
-        loc, scale, carry = self.actor.apply(params["actor"], obs_n[:, None], rs.mask[:, None],
+        if self.imputer is None:
+            return obs, rs.mask, rs.history
+        history, filled = imputation.fill_step(self.imputer, self._imputer_params(imputer, normalizer),
+                                               rs.history, obs, rs.mask, rs.first)
+        return jax.lax.stop_gradient(filled), jnp.ones_like(rs.mask), history
+
+    def _env_step(self, params, normalizer, reset_pool, rs: RolloutState, key, imputer=None):
+        obs = rs.env_state.obs
+        pol_obs, pol_mask, history = self._policy_input(imputer, normalizer, rs)
+        obs_n = self._normalize(normalizer, pol_obs)
+        loc, scale, carry = self.actor.apply(params["actor"], obs_n[:, None], pol_mask[:, None],
                                              rs.first[:, None], rs.carry)
         loc, scale = loc[:, 0], scale[:, 0]
         u = loc + scale * jax.random.normal(key, loc.shape)
@@ -273,7 +319,9 @@ class PPOTrainer:
         truncation = nxt.info["truncation"]
         tr = Transition(obs=obs, next_obs=nxt.obs, mask=rs.mask, first=rs.first, u=u,
                         log_prob=gaussian_log_prob(u, loc, scale), reward=nxt.reward,
-                        terminated=done * (1.0 - truncation), done=done, nan=nxt.info["nan"])
+                        terminated=done * (1.0 - truncation), done=done, nan=nxt.info["nan"],
+                        policy_obs=None if self.imputer is None else pol_obs,
+                        window=None if self.imputer is None else history)
         ep_ret = rs.episode_return + nxt.reward
         ep_len = rs.episode_length + 1
         finished = {"return": jnp.sum(ep_ret * done), "length": jnp.sum(ep_len * done),
@@ -287,11 +335,11 @@ class PPOTrainer:
                           mask=jnp.where(is_done[:, None], pool_mask, rs.mask),
                           first=is_done, carry=carry,
                           episode_return=ep_ret * (1.0 - done),
-                          episode_length=ep_len * (1.0 - done))
+                          episode_length=ep_len * (1.0 - done), history=history)
         step_metrics = {k: jnp.mean(v) for k, v in nxt.metrics.items()}
         return rs, (tr, finished, step_metrics)
 
-    def _unroll(self, params, normalizer, rs: RolloutState, key):
+    def _unroll(self, params, normalizer, rs: RolloutState, key, imputer=None):
         """One unroll of ``unroll_length`` steps; returns transitions [T, B] and the carry at
         the unroll's start (for recurrent policies)."""
         cfg = self.cfg
@@ -301,7 +349,7 @@ class PPOTrainer:
              self._draw_masks(k_mask, cfg.num_envs)), self.mesh)
         rs = sharding.constrain_envs(rs, self.mesh)
         carry0 = rs.carry
-        step = functools.partial(self._env_step, params, normalizer, pool)
+        step = functools.partial(self._env_step, params, normalizer, pool, imputer=imputer)
         rs, (tr, finished, step_metrics) = jax.lax.scan(
             step, rs, jax.random.split(k_steps, cfg.unroll_length))
         return rs, (tr, carry0, finished, step_metrics)
@@ -312,7 +360,12 @@ class PPOTrainer:
         cfg = self.cfg
         obs_n = self._normalize(normalizer, tr.obs)
         k_drop, k_ent = jax.random.split(key)
-        loc, scale, _ = self.actor.apply(params["actor"], obs_n, tr.mask, tr.first, carry0,
+        # the policy is evaluated on exactly what it was given while acting
+        if self.imputer is None:
+            pol_n, pol_mask = obs_n, tr.mask
+        else:
+            pol_n, pol_mask = self._normalize(normalizer, tr.policy_obs), jnp.ones_like(tr.mask)
+        loc, scale, _ = self.actor.apply(params["actor"], pol_n, pol_mask, tr.first, carry0,
                                          train=True, rngs={"dropout": k_drop})
         log_prob = gaussian_log_prob(tr.u, loc, scale)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -342,7 +395,7 @@ class PPOTrainer:
         cfg = self.cfg
         key, k_roll, k_update = jax.random.split(ts.key, 3)
         rs, (tr, carry0, finished, step_metrics) = jax.lax.scan(
-            lambda rs, k: self._unroll(ts.params, ts.normalizer, rs, k),
+            lambda rs, k: self._unroll(ts.params, ts.normalizer, rs, k, imputer=ts.imputer),
             ts.rollout, jax.random.split(k_roll, cfg.rollouts_per_iteration))
         # tr leaves [R, T, B, ...] -> sequences [R * B, T, ...]; carry0 [R, B, ...] -> [R * B, ...]
         tr = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1,) + x.shape[1:2] + x.shape[3:]), tr)
@@ -373,6 +426,11 @@ class PPOTrainer:
         (params, opt_state), losses = jax.lax.scan(
             epoch, (ts.params, ts.opt_state), jax.random.split(k_update, cfg.update_epochs))
 
+        imputer, imputer_opt = ts.imputer, ts.imputer_opt
+        if self.imputer is not None:
+            key, k_imp = jax.random.split(key)
+            imputer, imputer_opt, imp_loss = self._update_imputer(imputer, imputer_opt, normalizer, tr, k_imp)
+
         count = finished["count"].sum()
         # Loss means over the minibatches with a finite gradient (the others were skipped by
         # apply_if_finite); NaN when there was none, which the driver treats as divergence.
@@ -390,9 +448,37 @@ class PPOTrainer:
             "train/nan_resets": tr.nan.sum(),
             "train/mask_present": tr.mask.mean(),
         })
+        if self.imputer is not None:
+            metrics["imputer/loss"] = imp_loss
         ts = TrainState(params=params, opt_state=opt_state, normalizer=normalizer, rollout=rs,
-                        key=key, iteration=ts.iteration + 1)
+                        key=key, iteration=ts.iteration + 1, imputer=imputer, imputer_opt=imputer_opt)
         return ts, metrics
+
+    def _update_imputer(self, net, opt_state, normalizer, tr: Transition, key):
+        """One epoch of Adam over this iteration's steps: predict each step's true observation
+        from the window the rollout fed the imputer, on the failed entries (paper Sec. 8.10 b:
+        the imputer trained simultaneously with the policy). -> (net, opt_state, mean loss)."""
+        cfg = self.cfg
+        flat = lambda x: x.reshape((-1,) + x.shape[2:])  # [N, T, ...] -> [N * T, ...]
+        windows, targets, mask = flat(tr.window), flat(tr.obs), flat(tr.mask)
+        stats = self._imputer_params(None, normalizer)
+        stats.pop("net")
+        n = windows.shape[0] - windows.shape[0] % cfg.num_minibatches
+        perm = jax.random.permutation(key, windows.shape[0])[:n].reshape(cfg.num_minibatches, -1)
+
+        def loss_fn(net, idx):
+            sse, count = imputation.imputation_loss(self.imputer, net, stats, windows[idx],
+                                                    targets[idx], mask[idx])
+            return sse / jnp.maximum(count, 1.0)
+
+        def step(carry, idx):
+            net, opt_state = carry
+            loss, grads = jax.value_and_grad(loss_fn)(net, idx)
+            updates, opt_state = self.imputer_optimizer.update(grads, opt_state, net)
+            return (optax.apply_updates(net, updates), opt_state), loss
+
+        (net, opt_state), losses = jax.lax.scan(step, (net, opt_state), perm)
+        return net, opt_state, jnp.mean(losses)
 
     # --- the contract of rme_jax.algo.Trainer ------------------------------------------------
     def run_chunk(self, state: TrainState, num_iterations: int | None = None):

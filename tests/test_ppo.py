@@ -154,3 +154,50 @@ def test_masks_are_kept_for_the_episode_and_redrawn_on_reset():
         assert np.all(same[~first])  # within an episode the mask never changes
         if t == 5:  # first reset: every env starts a new episode with the pool's mask
             np.testing.assert_array_equal(mask, np.asarray(pool[1]))
+
+
+def test_learned_imputation_in_the_training_loop():
+    """Paper Sec. 8.10 b: an imputer trained alongside the policy fills the failed sensors; the
+    policy gets the filled observation and an all-ones mask, in the rollout and in the update."""
+    from rme_jax import imputation
+    from rme_jax.networks import gaussian_log_prob as glp
+
+    env = envs.make("probe-reach")
+    cfg = dataclasses.replace(PROBE_CFG, impute="mlp:4", impute_lr=1e-3, chunk_iterations=20,
+                              total_env_steps=64 * 20 * 4 * 20, encoder=EncoderConfig(kind="mlp", hidden=(32,)))
+    trainer = ppo.make_train(cfg, env)
+    assert isinstance(trainer.agent, imputation.ImputingAgent)
+    ts = trainer.init(jax.random.PRNGKey(0))
+    rs, (tr, carry0, _, _) = jax.jit(lambda ts, k: trainer._unroll(ts.params, ts.normalizer, ts.rollout, k,
+                                                                     imputer=ts.imputer))(ts, jax.random.PRNGKey(1))
+    keep = np.asarray(env.layout.expand(tr.mask)) > 0.5
+    obs, filled = np.asarray(tr.obs), np.asarray(tr.policy_obs)
+    np.testing.assert_array_equal(filled[keep], obs[keep])  # present sensors pass through
+    assert (~keep).any() and np.abs(filled[~keep] - obs[~keep]).max() > 1e-3  # failed ones: imputed
+    assert tr.window.shape == tr.obs.shape[:2] + (4, env.layout.obs_size)
+    # the behaviour log-probs are those of the filled observation with an all-ones mask
+    pol_n = trainer._normalize(ts.normalizer, tr.policy_obs)
+    loc, scale, _ = trainer.actor.apply(ts.params["actor"], jnp.swapaxes(pol_n, 0, 1),
+                                        jnp.ones_like(jnp.swapaxes(tr.mask, 0, 1)),
+                                        jnp.swapaxes(tr.first, 0, 1), carry0)
+    np.testing.assert_allclose(glp(jnp.swapaxes(tr.u, 0, 1), loc, scale), jnp.swapaxes(tr.log_prob, 0, 1),
+                               rtol=1e-4, atol=1e-4)
+
+    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    loss = np.asarray(metrics["imputer/loss"])
+    assert np.isfinite(loss).all()
+    # 'position' is copied in 'position_copy': with it failed, the trained imputer recovers it
+    params = trainer.agent_params(state)
+    mask = jnp.asarray(masks.failure_mask(env.layout, "position"))[None].repeat(256, 0)
+    targets = tr.obs.reshape(-1, env.layout.obs_size)[:256]
+    windows = jnp.broadcast_to(targets[:, None], (256, 4, env.layout.obs_size))  # as at an episode start
+
+    def err(net):
+        p = dict(params["imputer"], net=net)
+        return float(jnp.mean((imputation.Imputer.predict(trainer.imputer, p, windows, mask)[:, 1]
+                               - targets[:, 1]) ** 2))
+    print("imputation error of position, trained vs initial:", err(state.imputer), err(ts.imputer))
+    assert err(state.imputer) < 0.25 * err(ts.imputer), (err(state.imputer), err(ts.imputer))
+    # evaluation acts through the same imputation (ImputingAgent with the trained imputer)
+    out = make_evaluator(env, trainer.agent, 8)(params, mask[0], jax.random.PRNGKey(2))
+    assert np.isfinite(np.asarray(out["return"])).all()

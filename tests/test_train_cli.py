@@ -1,5 +1,6 @@
 """train.py end to end: run directory contents, resume identical to an uninterrupted run."""
 
+import dataclasses
 import json
 import os
 
@@ -56,6 +57,10 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
         train.main(["--algo", "sac"])
     with pytest.raises(SystemExit, match="unknown encoder 'transformer-xl'; valid: rme"):
         train.main(["--env", "probe-reach", "--encoder", "transformer-xl", "--run-dir", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="unknown imputer 'gru'; valid: mlp, lstm"):
+        train.main(["--env", "probe-reach", "--impute", "gru:10", "--run-dir", str(tmp_path / "y")])
+    with pytest.raises(SystemExit, match="history after ':' must be an integer"):
+        train.main(["--env", "probe-reach", "--impute", "mlp:ten", "--run-dir", str(tmp_path / "z")])
     with pytest.raises(SystemExit, match="not a run directory"):
         train.main(["--resume", str(tmp_path)])
     run = str(tmp_path / "r")
@@ -196,3 +201,24 @@ def test_a_diverged_run_stops_with_its_last_good_checkpoint_and_says_why(tmp_pat
     rows = [json.loads(line) for line in open(os.path.join(run, "diverged.jsonl"))]
     assert [r["iteration"] for r in rows] == [3, 4]
     assert not np.isfinite(rows[-1]["loss/policy"]) and rows[0]["train/skipped_updates"] > 0
+
+
+def test_a_run_with_in_loop_imputation_resumes_exactly_and_evaluates(tmp_path):
+    """The imputer's params and Adam state are part of the training state (resume == one run);
+    eval.py loads the run and acts through its imputer."""
+    import eval as eval_cli
+
+    cfg = dataclasses.replace(tiny_ppo(num_envs=8, unroll_length=5, iterations=2, chunk_iterations=1),
+                              impute="mlp:3", encoder=EncoderConfig(kind="mlp", hidden=(16,)))
+    spec = driver.RunSpec(env="probe-reach", algo="ppo", algo_config=cfg)
+    a = driver.run(spec, str(tmp_path / "a"), progress=False)
+    b_dir = str(tmp_path / "b")
+    driver.run(spec, b_dir, max_chunks=1, progress=False)
+    b = driver.run(spec, b_dir, resume=True, progress=False)
+    assert a.imputer is not None
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert eval_cli.main(["--run", b_dir, "--fail", "position", "--episodes", "2", "--seeds", "1"]) == 0
+    report = json.load(open(os.path.join(b_dir, "eval_position.json")))
+    assert "in-loop imputer mlp:3" in report["title"], report["title"]
+    assert np.isfinite(report["rows"][0]["return_mean"])
