@@ -83,9 +83,10 @@ def evaluate_entry(entry: dict, args, log=print) -> dict:
     if run.spec.env == "cassie":
         out["commandability"], out["commandability_note"] = fe.commandability(
             run, failures, settings, agent, wrap)
-    if imputer is not None:
+    if imputer is not None or isinstance(run.agent, imp.ImputingAgent):  # post hoc, or in the loop
         singles = [(n, m) for n, m in failures if n in layout.droppable_names]
-        out["imputation_curves"] = fe.imputation_curves(run, imputer, params, singles, settings)
+        out["imputation_curves"] = fe.imputation_curves(run, imputer, params if imputer else None,
+                                                        singles, settings)
     return out
 
 

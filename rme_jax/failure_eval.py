@@ -311,14 +311,23 @@ def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = N
 
 
 def imputation_curves(run: LoadedRun, imputer, imputer_params, failures, settings: EvalSettings):
-    """Figure 8: {failure: {'mse', 'nmse', 'alive'} lists [T]} for every failure but 'none'."""
-    agent = imp.ImputingAgent(run.agent, imputer)
+    """Figure 8: {failure: {'mse', 'nmse', 'alive'} lists [T]} for every failure but 'none'.
+
+    ``imputer`` None: the run's own agent imputes (PPO trained with ``--impute``)."""
+    if imputer is None:
+        if not isinstance(run.agent, imp.ImputingAgent):
+            raise ValueError(f"run {run.run_dir} has no imputer of its own; give one")
+        agent = run.agent
+    else:
+        agent = imp.ImputingAgent(run.agent, imputer)
     curve = imp.make_error_curve(run.env, agent, settings.episodes, settings.episode_length,
                                  settings.deterministic)
     named = [(n, m) for n, m in failures if n != "none"]
     if not named:
         return {}
-    params = {"policy": run.policy(settings.policy_seed or 0), "imputer": imputer_params}
+    params = run.policy(settings.policy_seed or 0)
+    if imputer is not None:
+        params = {"policy": params, "imputer": imputer_params}
     masks = jnp.asarray(np.stack([m for _, m in named]))
     out = jax.device_get(jax.jit(jax.vmap(curve, (None, 0, None)))(params, masks, settings.keys()[0]))
     return {n: {k: np.asarray(v[i]).tolist() for k, v in out.items()} for i, (n, _) in enumerate(named)}

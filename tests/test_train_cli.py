@@ -222,3 +222,12 @@ def test_a_run_with_in_loop_imputation_resumes_exactly_and_evaluates(tmp_path):
     report = json.load(open(os.path.join(b_dir, "eval_position.json")))
     assert "in-loop imputer mlp:3" in report["title"], report["title"]
     assert np.isfinite(report["rows"][0]["return_mean"])
+    # the paper's tables take it as an entry like any run, Figure 8 from its own imputer
+    from benchmarks import failure_tables
+
+    out = str(tmp_path / "tables")
+    assert failure_tables.main(["--out", out, "--episodes", "2", "--seeds", "1",
+                                "--entry", f"In-loop imputation={b_dir}"]) == 0
+    curves = json.load(open(os.path.join(out, "failure_tables.json")))[0]["imputation_curves"]
+    assert set(curves) == {"target", "position", "position_copy"}
+    assert os.path.getsize(os.path.join(out, "fig8_probe-reach.png")) > 0
