@@ -108,7 +108,8 @@ for item in "$@"; do
       # a full TD-MPC2 walker run through the training driver (runs/<step>); the curve benchmark
       # with updates/s and memory is benchmarks/tdmpc2_walker.py (step tdmpc2-bench)
       if [ "$step" = tdmpc2-bench ]; then
-        timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${TDMPC2_BENCH:-} \
+        # checkpoints in $RUNS/tdmpc2-bench: the same step on a still-warm machine resumes there
+        timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${TDMPC2_BENCH:-} --ckpt-dir $RUNS/tdmpc2-bench \
           --max-seconds $(( limit - 40 )) --out "$OUT/tdmpc2_walker.json"
       else
         train_step "$step" "$limit" walker-walk tdmpc2
