@@ -51,8 +51,7 @@ saved_state() { latest_ckpt "$1"; ls -1 "$1/portable" 2>/dev/null | grep -E '^[0
 # train_step STEP LIMIT ENV ALGO: a train.py run named STEP; flags from $PPO_NAME / $CASSIE_NAME /
 # $TDMPC2_NAME (upper case; the bare step reads PPO_FLAGS / CASSIE_FLAGS / TDMPC2_FLAGS). If
 # $RUNS/STEP (a warm machine) or runs/gpu/STEP (carried here) holds a checkpoint, the run resumes
-# from it (RESUME_FLAGS: extra flags of the resumed run, e.g. --max-chunks 1); a fresh run needs a
-# step name not used before on this machine.
+# from it (RESUME_FLAGS: extra flags of the resumed run, e.g. --max-chunks 1).
 train_step() {
   local step=$1 limit=$2 env=$3 algo=$4 prefix var rd
   prefix=$(echo "${step%%-*}" | tr 'a-z' 'A-Z')
@@ -65,6 +64,9 @@ train_step() {
     fi
     timeout "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${RESUME_FLAGS:-}
   else
+    # a dir without any checkpoint (a run cut off before its first save) is moved aside, not
+    # reused: train.py refuses to start a fresh run in a directory that holds one
+    [ -e "$RUNS/$step" ] && mv "$RUNS/$step" "$RUNS/$step.unfinished-$(date +%s)"
     timeout "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
       --max-minutes $mins --run-dir $RUNS/$step ${!var:-}
   fi

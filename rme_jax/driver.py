@@ -115,6 +115,16 @@ def _network_fields(spec: RunSpec) -> dict[str, Any]:
     return {k: v for k, v in config_lib.flatten(spec.algo_config).items() if k not in skip}
 
 
+def _refuse_to_overwrite(run_dir: str) -> None:
+    """A fresh run never writes into a directory that already holds one (its config, metrics
+    and checkpoints would be overwritten or mixed with the new run's)."""
+    held = [name for name in ("config.json", "metrics.jsonl", "checkpoints", AGENT_DIR, PORTABLE_DIR)
+            if os.path.exists(os.path.join(run_dir, name))]
+    if held:
+        raise CheckpointError(f"{run_dir} already holds a run ({', '.join(held)}); continue it with "
+                              f"`python train.py --resume {run_dir}` or choose another --run-dir")
+
+
 class TrainingDiverged(RuntimeError):
     pass
 
@@ -136,6 +146,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     is when this session's wall-clock starts (default: now); train.py passes its process start.
     """
     start = time.time() if started_at is None else started_at
+    if not resume:
+        _refuse_to_overwrite(run_dir)
     cfg = spec.algo_config
     env, trainer = build(spec)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))

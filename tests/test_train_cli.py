@@ -67,6 +67,13 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
     assert train.main(["--env", "probe-reach", "--run-dir", run, "--steps", "160", "--max-chunks", "1"] + TINY_FLAGS) == 0
     with pytest.raises(SystemExit, match="cannot change"):
         train.main(["--resume", run, "--encoder.d-model", "32"])
+    # a fresh run into a directory that holds one is refused, and the saved run is untouched
+    before = {f: os.path.getmtime(os.path.join(run, f)) for f in ("config.json", "metrics.jsonl")}
+    steps = Checkpointed(run)
+    assert train.main(["--env", "probe-reach", "--run-dir", run, "--steps", "160"] + TINY_FLAGS) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert Checkpointed(run) == steps
+    assert before == {f: os.path.getmtime(os.path.join(run, f)) for f in before}
 
 
 def test_walker_run_resumed_equals_uninterrupted(tmp_path):
