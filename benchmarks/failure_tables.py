@@ -47,8 +47,8 @@ def parse_entry(text: str) -> dict:
         key, _, value = opt.partition("=")
         key, value = key.strip(), value.strip()
         if key == "impute":
-            arch, _, hist = value.partition(":")
-            entry["impute"] = (arch, int(hist or 10))
+            entry["impute"] = value  # ARCH:H, checked by imputation.parse_imputer
+            imp.parse_imputer(value)
         elif key == "data":
             entry["data"] = value
         elif key == "policy_seed":
@@ -65,11 +65,10 @@ def evaluate_entry(entry: dict, args, log=print) -> dict:
     failures = fe.parse_failures(layout, spec)
     settings = fe.EvalSettings(episodes=args.episodes, seeds=args.seeds, seed=args.seed,
                                episode_length=args.episode_length, policy_seed=entry["policy_seed"])
-    agent = wrap = imputer = None
+    agent = wrap = imputer = params = None
     label = entry["label"] or run.label
     if entry["impute"]:
-        arch, hist = entry["impute"]
-        cfg = imp.ImputerConfig(arch=arch, history=hist, epochs=args.imputer_epochs)
+        cfg = imp.parse_imputer(entry["impute"], epochs=args.imputer_epochs)
         data_run = fe.load_run(entry["data"], env=run.spec.env) if entry["data"] else None
         imputer, params, _ = fe.learned_imputer(run, cfg, None, data_run, args.imputer_episodes,
                                                 args.seed, log=log)
@@ -85,8 +84,7 @@ def evaluate_entry(entry: dict, args, log=print) -> dict:
             run, failures, settings, agent, wrap)
     if imputer is not None or isinstance(run.agent, imp.ImputingAgent):  # post hoc, or in the loop
         singles = [(n, m) for n, m in failures if n in layout.droppable_names]
-        out["imputation_curves"] = fe.imputation_curves(run, imputer, params if imputer else None,
-                                                        singles, settings)
+        out["imputation_curves"] = fe.imputation_curves(run, imputer, params, singles, settings)
     return out
 
 

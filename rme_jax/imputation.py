@@ -410,7 +410,6 @@ def parse_imputer(spec: str, **overrides) -> ImputerConfig:
     return ImputerConfig(arch=arch, history=history, **overrides)
 
 
-
 @struct.dataclass
 class ImputingCarry:
     policy: Any  # the base agent's carry

@@ -405,6 +405,8 @@ class PPOTrainer:
             normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
         adv, targets = self._advantages(ts.params, normalizer, tr)
 
+        if self.imputer is not None:
+            imputer_tr, tr = tr, tr.replace(window=None)  # the PPO minibatches need no windows
         num_seq = tr.reward.shape[0]
         grad_fn = jax.grad(self._loss, has_aux=True)
 
@@ -429,7 +431,8 @@ class PPOTrainer:
         imputer, imputer_opt = ts.imputer, ts.imputer_opt
         if self.imputer is not None:
             key, k_imp = jax.random.split(key)
-            imputer, imputer_opt, imp_loss = self._update_imputer(imputer, imputer_opt, normalizer, tr, k_imp)
+            imputer, imputer_opt, imp_loss = self._update_imputer(imputer, imputer_opt, normalizer,
+                                                                  imputer_tr, k_imp)
 
         count = finished["count"].sum()
         # Loss means over the minibatches with a finite gradient (the others were skipped by
@@ -461,8 +464,7 @@ class PPOTrainer:
         cfg = self.cfg
         flat = lambda x: x.reshape((-1,) + x.shape[2:])  # [N, T, ...] -> [N * T, ...]
         windows, targets, mask = flat(tr.window), flat(tr.obs), flat(tr.mask)
-        stats = self._imputer_params(None, normalizer)
-        stats.pop("net")
+        stats = self._imputer_params(None, normalizer)  # imputation_loss puts each net in
         n = windows.shape[0] - windows.shape[0] % cfg.num_minibatches
         perm = jax.random.permutation(key, windows.shape[0])[:n].reshape(cfg.num_minibatches, -1)
 
