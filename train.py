@@ -96,6 +96,28 @@ def _parse_env_sets(env_name: str, items: list[str]) -> dict:
     return out
 
 
+def _given(argv, flag: str) -> bool:
+    """Whether ``flag`` appears on the command line (as ``--flag V`` or ``--flag=V``)."""
+    return any(a == flag or a.startswith(flag + "=") for a in argv)
+
+
+def _check_resume_flags(argv, args, spec) -> None:
+    """A resumed run keeps the run's env, algorithm, seeds and env settings (they define its
+    state); a flag that would change one is refused rather than ignored."""
+    stored = {"--env": spec.env, "--algo": spec.algo, "--seed": spec.seed, "--num-seeds": spec.num_seeds}
+    given = {"--env": args.env, "--algo": args.algo, "--seed": args.seed, "--num-seeds": args.num_seeds}
+    bad = [f"{f} (run has {stored[f]!r}, given {given[f]!r})" for f in stored
+           if _given(argv, f) and given[f] != stored[f]]
+    if args.env_set:
+        env_sets = _parse_env_sets(spec.env, args.env_set)
+        plain = lambda v: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v  # noqa: E731
+        if any(plain(spec.env_overrides.get(k)) != plain(v) for k, v in env_sets.items()):
+            bad.append(f"--env-set (run has {spec.env_overrides or 'no overrides'})")
+    if bad:
+        raise SystemExit(f"cannot change {'; '.join(bad)} when resuming {args.resume}: they define "
+                         f"the run; start a new run instead")
+
+
 def _pick_preset(algo_mod, env: str, preset: str):
     if preset == "auto":
         import jax
@@ -130,6 +152,8 @@ def main(argv=None, started_at: float | None = None) -> int:
 
 def _setup(argv):
     base, _ = _base_parser().parse_known_args(argv)
+    if base.resume and not _given(argv, "--algo") and os.path.exists(os.path.join(base.resume, "config.json")):
+        base.algo = driver.load_spec(base.resume).algo  # its flags are the resumed run's
     if base.env not in envs_lib.names():
         raise SystemExit(f"unknown environment {base.env!r}; valid: {', '.join(envs_lib.names())}")
     if base.algo not in driver.ALGOS:
@@ -150,6 +174,9 @@ def _setup(argv):
             raise SystemExit(f"cannot change {frozen} when resuming (they define the network or "
                              f"the data); allowed: {', '.join(driver.RESUMABLE_CHANGES)}")
         spec = dataclasses.replace(spec, algo_config=config_lib.apply_overrides(spec.algo_config, changed))
+        _check_resume_flags(argv, args, spec)
+        if _given(argv, "--checkpoint-every"):
+            spec = dataclasses.replace(spec, checkpoint_every=args.checkpoint_every)
         run_dir = args.resume
     else:
         cfg = config_lib.apply_overrides(_pick_preset(algo_mod, args.env, args.preset), overrides)

@@ -23,7 +23,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 RUNS=${RUNS:-$PWD/runs/device}
 copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training checkpoints
   [ -d "$2" ] || return
-  mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints .) | tar xf - -C "$OUT/runs/$1"
+  mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints --exclude='./set_aside/*/checkpoints' .) | tar xf - -C "$OUT/runs/$1"
 }
 resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run without its
   # checkpoints but with its portable export (PPO: the state minus env states), plus the latest
@@ -32,7 +32,7 @@ resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run wi
   [ -d "$2" ] || return
   local last b tmp=/tmp/resumable.tar
   last=$(latest_ckpt "$2"); b=$(basename "$2")
-  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" "$b" && gzip -c $tmp > "$FINAL/$1-run.tgz" &&
+  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" --exclude="$b/set_aside/*/checkpoints" "$b" && gzip -c $tmp > "$FINAL/$1-run.tgz" &&
    if [ -n "$last" ]; then
      tar rf $tmp "$b/checkpoints/$last" && gzip -c $tmp > /tmp/resumable-full.tgz &&
      if [ "$(stat -c %s /tmp/resumable-full.tgz)" -le ${MAX_RETURN_BYTES:-16000000} ]; then

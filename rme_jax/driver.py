@@ -184,6 +184,10 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         state = _place(state, shardings)
         prior = float(meta.get("elapsed_s", 0.0))
         iteration = int(meta["iteration"])
+        aside = _set_aside_later(run_dir, iteration, (ckpt, export, portable), metrics_log)
+        if aside:
+            log(f"the saves and metric rows after iteration {iteration} were moved (not "
+                f"deleted) to {aside}")
         metrics_log.truncate_after(iteration)
         log(f"resumed {run_dir} at iteration {iteration} ({iteration * trainer.env_steps_per_iteration:,} env steps)")
     write_json_atomic(os.path.join(run_dir, "config.json"), spec.to_json())
@@ -280,6 +284,30 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             bar.close()
         metrics_log.close()
     return state
+
+
+def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: MetricsLog) -> str | None:
+    """Resuming from a step before the latest (``--resume-step``) starts a branch: the saves and
+    metric rows past ``iteration`` belong to the abandoned continuation. They are moved, whole,
+    to ``run_dir/set_aside/<time>/`` (nothing is deleted), so the run's checkpoints and rows
+    stay consistent and the new saves of those steps do not collide with the old ones.
+    Returns that directory, or None when nothing lay past ``iteration``."""
+    later = [(c, s) for c in checkpointers if c is not None for s in c.steps() if s > iteration]
+    rows_later = any(r["iteration"] > iteration for r in metrics_log.rows)
+    if not later and not rows_later:
+        return None
+    dest = os.path.join(run_dir, "set_aside", time.strftime("%Y%m%d-%H%M%S"))
+    while os.path.exists(dest):
+        dest += "+"
+    os.makedirs(dest)
+    if os.path.exists(metrics_log.jsonl):  # the rows as they were, before the truncation
+        with open(metrics_log.jsonl, "rb") as src, open(os.path.join(dest, "metrics.jsonl"), "wb") as dst:
+            dst.write(src.read())
+    for c, step in later:
+        sub = os.path.join(dest, os.path.relpath(c.directory, run_dir))
+        os.makedirs(sub, exist_ok=True)
+        os.replace(os.path.join(c.directory, str(step)), os.path.join(sub, str(step)))
+    return dest
 
 
 def _portable(state, transient: tuple[str, ...]) -> dict[str, Any]:

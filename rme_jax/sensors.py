@@ -114,6 +114,10 @@ class SensorLayout:
 
     def expand(self, mask):
         """Per-sensor mask [..., K] -> per-entry mask [..., obs_size] (works on numpy and jax)."""
+        if mask.shape[-1] != self.num_droppable:  # a gather would clamp, not fail
+            raise ValueError(f"mask has {mask.shape[-1]} entries; this layout has "
+                             f"{self.num_droppable} droppable sensors "
+                             f"({', '.join(self.droppable_names)})")
         xp = _array_module(mask)
         ones = xp.ones(mask.shape[:-1] + (1,), dtype=mask.dtype)
         return xp.concatenate([mask, ones], axis=-1)[..., self.dim_owner]

@@ -135,7 +135,7 @@ def test_registry_builds_cassie_with_the_paper_layout(env):
     assert set(LAYOUT.sensor("left_shin").indices) == {27, 31}
     assert cassie.make_layout(("vx", "vy", "yaw_rate")).obs_size == 40
     assert cassie.make_layout(("vx",)).obs_size == 38
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"commands must be distinct entries of \('vx'"):
         envs.make("cassie", commands=("vx", "spin"))
     assert envs.default_config("cassie").episode_length == 400
 
@@ -170,6 +170,25 @@ def test_stands_under_pd_for_one_second(env, rollout):
     for k in ("reward/frc_left", "reward/vx", "reward/torque", "vel_x"):
         assert k in last.metrics and np.isfinite(np.asarray(last.metrics[k])).all()
     assert (np.asarray(last.info["steps"]) == STEPS).all()
+
+
+def test_a_low_or_tilted_pelvis_ends_the_episode_as_termination(env, rollout):
+    first, _, _ = rollout
+    d = jax.tree.map(lambda x: x[0], first.pipeline_state)
+    assert float(env.fallen(d)) == 0.0
+    low = d.replace(qpos=d.qpos.at[2].set(env.config.min_height - 0.05))
+    assert float(env.fallen(low)) == 1.0
+    for deg, want in ((env.config.max_tilt_deg - 5, 0.0), (env.config.max_tilt_deg + 5, 1.0)):
+        half = np.radians(deg) / 2  # a rotation about the pelvis x axis, from upright
+        tilted = d.replace(qpos=d.qpos.at[3:7].set(jnp.array([np.cos(half), np.sin(half), 0, 0])))
+        assert float(env.fallen(tilted)) == want, deg
+    # through step: a pelvis dropped below min_height ends the episode as a termination
+    state = jax.tree.map(lambda x: x[:2], first)
+    qpos = state.pipeline_state.qpos.at[0, 2].set(env.config.min_height - 0.2)
+    state = state.replace(pipeline_state=state.pipeline_state.replace(qpos=qpos))
+    out = jax.jit(jax.vmap(env.step))(state, jnp.zeros((2, env.action_size)))
+    np.testing.assert_array_equal(np.asarray(out.done), [1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(out.info["truncation"]), [0.0, 0.0])
 
 
 def test_foot_forces_equal_mjx_contact_forces(env, rollout):
@@ -251,7 +270,7 @@ def test_reward_terms_stay_in_unit_interval():
     for k, v in terms.items():
         v = np.asarray(v)
         assert ((v >= 0) & (v <= 1)).all(), k
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="reward weights must be 10 numbers summing to 1"):
         RewardConfig(weights=(0.5,) * 10)
 
 

@@ -1,5 +1,6 @@
 """Checkpoints: exact round trip, interrupted saves ignored, clear errors on bad input."""
 
+import json
 import os
 
 import jax
@@ -85,7 +86,10 @@ def test_a_checkpoint_saved_on_another_device_topology_restores_here(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     subprocess.run([sys.executable, "-c", SAVE_ON_SECOND_DEVICE.format(root=root, path=str(tmp_path))],
                    env=env, check=True, capture_output=True)
-    assert len(jax.devices()) == 1 or jax.devices()[0].id == 0
+    # the save records the other device (orbax's sharding file), which this process lacks
+    recorded = json.load(open(os.path.join(str(tmp_path), "2", "state", "_sharding")))
+    assert {json.loads(v)["device_str"] for v in recorded.values()} == {"cpu:1"}
+    assert "cpu:1" not in {str(d) for d in jax.devices()}
     out, meta = Checkpointer(str(tmp_path)).restore(
         {"w": jax.ShapeDtypeStruct((3,), jnp.float32), "k": jax.ShapeDtypeStruct((), jnp.int32)})
     np.testing.assert_array_equal(out["w"], np.arange(3.0))

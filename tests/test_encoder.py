@@ -43,6 +43,17 @@ def test_shapes_and_batch_dims(kind):
     assert enc.apply(params, obs[0, 0], mask[0, 0]).shape == (32,)
 
 
+@pytest.mark.parametrize("kind", ENCODER_KINDS)
+def test_a_mask_of_the_wrong_length_is_refused(kind):
+    # (an index gather would clamp a short mask and treat the missing sensor as present)
+    enc, params, obs, _ = _init(kind)
+    for k in (6, 8):
+        with pytest.raises(ValueError, match=f"mask has {k} entries; this layout has 7 droppable"):
+            enc.apply(params, obs, jnp.ones((6, k)))
+    with pytest.raises(ValueError, match="mask has 6 entries"):
+        LAYOUT.expand(np.ones((6,), np.float32))
+
+
 def test_mask_input_changes_rme_output():
     # RME sees the mask: zeroed values with mask=0 differ from genuinely zero values with mask=1.
     enc, params, obs, _ = _init("rme")
@@ -83,7 +94,10 @@ def test_image_tokens_are_left_out_when_failed():
 
 def test_network_dropout_only_in_training():
     enc, params, obs, mask = _init("mlp-netdrop", netdrop_rate=0.5)
-    np.testing.assert_array_equal(enc.apply(params, obs, mask), enc.apply(params, obs, mask))
+    # outside training the dropout rng is ignored: two different keys give the same output
+    e1 = enc.apply(params, obs, mask, rngs={"dropout": jax.random.PRNGKey(0)})
+    np.testing.assert_array_equal(e1, enc.apply(params, obs, mask, rngs={"dropout": jax.random.PRNGKey(1)}))
+    np.testing.assert_array_equal(e1, enc.apply(params, obs, mask))
     t1 = enc.apply(params, obs, mask, train=True, rngs={"dropout": jax.random.PRNGKey(0)})
     t2 = enc.apply(params, obs, mask, train=True, rngs={"dropout": jax.random.PRNGKey(1)})
     assert np.abs(t1 - t2).max() > 1e-4

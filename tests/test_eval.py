@@ -14,7 +14,7 @@ import pytest
 
 import eval as eval_cli
 import envs
-from rme_jax import driver, evaluation, ppo
+from rme_jax import driver, evaluation, ppo, runlog
 from rme_jax import failure_eval as fe
 from rme_jax.checkpoint import CheckpointError
 from rme_jax.encoder import EncoderConfig
@@ -161,6 +161,32 @@ def test_clear_errors_for_another_env_network_or_sensor(probe_run, tmp_path):
     json.dump(cfg, open(os.path.join(other, "config.json"), "w"))
     with pytest.raises(CheckpointError, match="env='probe-reach'"):
         fe.load_run(other)
+
+
+def test_bad_flags_and_paths_say_what_is_wrong(probe_run, tmp_path):
+    with pytest.raises(SystemExit, match="is not a run directory"):
+        eval_cli.main(["--run", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit, match="--fail-at-step must be >= 0 or 'random', got '-1'"):
+        eval_cli.main(["--run", probe_run, "--fail-at-step", "-1"])
+    with pytest.raises(SystemExit, match="policy seed 3 out of range: the run trained 1"):
+        eval_cli.main(["--run", probe_run, "--policy-seed", "3", "--episodes", "2"])
+    with pytest.raises(SystemExit, match="no checkpoint at step 999"):
+        eval_cli.main(["--run", probe_run, "--checkpoint-step", "999", "--episodes", "2"])
+
+
+def test_the_default_run_is_the_latest_one(tmp_path):
+    root = str(tmp_path / "runs")
+    with pytest.raises(FileNotFoundError, match="no runs directory"):
+        runlog.latest_run_dir(root)
+    os.makedirs(os.path.join(root, "not-a-run"))
+    with pytest.raises(FileNotFoundError, match="no run in"):
+        runlog.latest_run_dir(root)
+    for name, mtime in (("new", 2_000_000_000), ("old", 1_000_000_000)):
+        os.makedirs(os.path.join(root, name))
+        path = os.path.join(root, name, "config.json")
+        open(path, "w").write("{}")
+        os.utime(path, (mtime, mtime))
+    assert runlog.latest_run_dir(root) == os.path.join(root, "new")
 
 
 def test_video_is_skipped_with_a_reason_where_nothing_renders(probe_run, capsys):

@@ -66,7 +66,9 @@ def test_mlp_imputer_learns_position_copy_from_the_position(probe_data):
     print("position_copy test MSE", fit.test_mse_per_sensor["position_copy"], "variance", var)
     assert fit.test_mse_per_sensor["position_copy"] < 0.01 * var
     assert fit.test_loss < 0.01  # normalised units: 1 = predicting the mean
-    assert fit.num_samples == {"train": 52 * 20, "val": 6 * 20, "test": 6 * 20}
+    # 80/10/10 of 64 episodes: validation and test round 6.4 to 6 whole episodes, train the rest
+    assert fit.num_samples == {"train": (64 - 2 * round(0.1 * 64)) * 20, "val": round(0.1 * 64) * 20,
+                               "test": round(0.1 * 64) * 20}
 
 
 def test_learning_rate_is_chosen_by_validation_loss(probe_data):

@@ -106,7 +106,7 @@ def test_failure_masks_from_names():
     assert m.tolist() == [0, 1, 1, 1, 1, 1, 0]
     names = [n for n, _ in masks.failure_set(WALKER, "each")]
     assert names == list(WALKER.droppable_names)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="empty failure spec; valid: none, all, torso"):
         masks.failure_mask(WALKER, "")
 
 

@@ -19,6 +19,7 @@ import pytest
 from brax.envs.base import State
 
 import envs
+from envs.base import nan_guard
 from rme_jax.checkpoint import Checkpointer
 from rme_jax.encoder import EncoderConfig
 from rme_jax.evaluation import make_evaluator
@@ -317,6 +318,41 @@ def test_resume_from_checkpoint_is_exact(probe, tmp_path):
     resumed, _ = probe.chunk(restored)
     for x, y in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed)):
         np.testing.assert_array_equal(x, y)
+
+
+class BlowUpPointMass(PointMass):
+    """The probe, but its 'simulator' returns NaN when the point reaches a wall (|x| = 1); the
+    step goes through the envs' NaN guard, as an MJX env's does."""
+
+    def step(self, state, action):
+        nxt = super().step(state, action)
+        blown = jnp.abs(nxt.obs[0]) >= 1.0
+        obs, reward, terminated, metrics, nan = nan_guard(
+            ~blown, jnp.where(blown, jnp.nan, nxt.obs), nxt.reward, jnp.zeros(()), nxt.metrics)
+        trunc = nxt.info["truncation"] * (1.0 - terminated)
+        return nxt.replace(obs=obs, reward=reward, done=jnp.maximum(terminated, trunc),
+                           metrics=metrics, info=dict(nxt.info, nan=nan, truncation=trunc))
+
+
+def test_nan_guarded_steps_are_stored_as_terminal_and_never_reach_a_loss():
+    cfg = probe_config(total_env_steps=4 * 60, seed_steps=4 * 30, pretrain_updates=4,
+                       updates_per_iteration=1, chunk_iterations=60, buffer_size=240, mpc=False,
+                       eval_mpc=False, batch_size=16)
+    c = compiled(make_train(cfg, BlowUpPointMass()))
+    state, m = c.chunk(c.init(jax.random.PRNGKey(0)))
+    m, rows = jax.device_get(m), jax.device_get(state.replay.data)
+    nans = int(m["train/nan_resets"].sum())
+    assert nans > 0 and m["train/updates"].sum() > 0
+    for k, v in m.items():
+        assert np.isfinite(v).all(), k
+    for k, v in dataclasses.asdict(rows).items():
+        assert np.isfinite(v).all(), k
+    # each guarded step is one stored row: terminal, zero next observation and reward
+    guarded = (rows.terminated == 1) & (np.abs(rows.next_obs).sum(-1) == 0)
+    assert guarded.sum() == nans and (rows.reward[guarded] == 0).all()
+    # ... and the only terminal rows (the probe's other episode ends are time limits)
+    assert rows.terminated.sum() == nans
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.learner.params))
 
 
 # --- the MJX walker, compiled once -----------------------------------------------------------

@@ -32,16 +32,40 @@ def test_cli_writes_a_complete_run_directory_and_resumes(tmp_path):
     args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
     assert train.main(args + ["--max-chunks", "1"]) == 0
     assert Checkpointed(run) == [2]
-    assert train.main(["--resume", run, "--quiet"]) == 0
-    assert Checkpointed(run) == [2, 4, 6]
+    # --checkpoint-every is honoured on resume: chunks end at 4 and 6, only every 2nd is saved
+    assert train.main(["--resume", run, "--quiet", "--checkpoint-every", "2"]) == 0
+    assert Checkpointed(run) == [2, 6]
     for f in ("config.json", "metrics.jsonl", "metrics.csv", "curve.png"):
         assert os.path.getsize(os.path.join(run, f)) > 0, f
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run))
-    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    rows = Rows(run)
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5, 6]
     assert "eval/return" in rows[-1] and np.isfinite(rows[-1]["eval/return"])
     cfg = json.load(open(os.path.join(run, "config.json")))
     assert cfg["env"] == "probe-reach" and cfg["algo_config"]["encoder"]["d_model"] == 16
+    assert cfg["checkpoint_every"] == 2
+
+    # resuming from an earlier step branches: the later saves and rows are moved aside, whole,
+    # and the branch (deterministic) repeats iterations 3-4 exactly
+    assert train.main(["--resume", run, "--resume-step", "2", "--quiet", "--max-chunks", "1"]) == 0
+    assert Checkpointed(run) == [2, 4]
+    (aside,) = [os.path.join(run, "set_aside", d) for d in os.listdir(os.path.join(run, "set_aside"))]
+    assert sorted(os.listdir(os.path.join(aside, "checkpoints"))) == ["6"]
+    assert sorted(os.listdir(os.path.join(aside, "agent"))) == ["6"]
+    assert [r["iteration"] for r in Rows(aside)] == [1, 2, 3, 4, 5, 6]
+    branch = Rows(run)
+    assert [r["iteration"] for r in branch] == [1, 2, 3, 4]
+    losses = lambda r: {k: v for k, v in r.items() if k.startswith("loss/")}  # noqa: E731
+    for old, new in zip(rows[2:4], branch[2:4]):
+        assert losses(old) and np.allclose(list(losses(old).values()), list(losses(new).values()))
+    assert train.main(["--resume", run, "--quiet"]) == 0
+    assert Checkpointed(run) == [2, 4, 6]
+    assert [r["iteration"] for r in Rows(run)] == [1, 2, 3, 4, 5, 6]
+    assert np.allclose(list(losses(rows[5]).values()), list(losses(Rows(run)[5]).values()))
+
+
+def Rows(run):
+    return [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
 
 
 def Checkpointed(run):
@@ -67,6 +91,18 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
     assert train.main(["--env", "probe-reach", "--run-dir", run, "--steps", "160", "--max-chunks", "1"] + TINY_FLAGS) == 0
     with pytest.raises(SystemExit, match="cannot change"):
         train.main(["--resume", run, "--encoder.d-model", "32"])
+    # flags that define the run are refused on resume, not silently ignored
+    with pytest.raises(SystemExit, match=r"cannot change --seed \(run has 0, given 1\)"):
+        train.main(["--resume", run, "--seed", "1"])
+    with pytest.raises(SystemExit, match="cannot change --env .*'probe-reach'.*'walker-walk'"):
+        train.main(["--resume", run, "--env", "walker-walk"])
+    with pytest.raises(SystemExit, match="cannot change --num-seeds"):
+        train.main(["--resume", run, "--num-seeds=2"])
+    with pytest.raises(SystemExit, match="cannot change --env-set"):
+        train.main(["--resume", run, "--env-set", "episode_length=7"])
+    capsys.readouterr()
+    assert train.main(["--resume", run, "--resume-step", "5", "--quiet"]) == 2
+    assert "no checkpoint at step 5" in capsys.readouterr().err and Checkpointed(run) == [1]
     # a fresh run into a directory that holds one is refused, and the saved run is untouched
     before = {f: os.path.getmtime(os.path.join(run, f)) for f in ("config.json", "metrics.jsonl")}
     steps = Checkpointed(run)

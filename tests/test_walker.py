@@ -11,6 +11,7 @@ Tolerances, and why:
 """
 
 import dataclasses
+import os
 import numpy as np
 import pytest
 import jax
@@ -20,8 +21,14 @@ import envs
 from envs.walker import LAYOUT, PHYSICS_PRESETS, TASKS
 from rme_jax.sensors import UnknownNameError
 
-suite = pytest.importorskip("dm_control.suite")
-from dm_control.utils import rewards as dm_rewards  # noqa: E402
+try:  # the oracle; the test extra installs it. Without it only the oracle tests are skipped
+    from dm_control import suite
+    from dm_control.utils import rewards as dm_rewards
+except ImportError:
+    if os.environ.get("CI"):  # CI installs the test extra: a missing oracle is an error there
+        raise
+    suite = dm_rewards = None
+oracle = pytest.mark.skipif(suite is None, reason="dm_control (the oracle) is not installed")
 
 B = 4
 
@@ -77,6 +84,7 @@ def _dm_states(n, steps, seed=0):
     return out
 
 
+@oracle
 def test_model_matches_reference_figures(env):
     ref = suite.load("walker", "walk").physics.model
     m = env.mj_model
@@ -86,6 +94,7 @@ def test_model_matches_reference_figures(env):
     assert m.opt.timestep == ref.opt.timestep and env.control_dt == pytest.approx(0.025)
 
 
+@oracle
 @pytest.mark.parametrize("task", list(TASKS))
 def test_obs_and_reward_equal_dm_control_on_identical_states(env, fns, task):
     states = _dm_states(B, 25, seed=1)
@@ -103,6 +112,7 @@ def test_obs_and_reward_equal_dm_control_on_identical_states(env, fns, task):
         assert float(got[i]) == pytest.approx(stand * (5 * move + 1) / 6, abs=1e-5)
 
 
+@oracle
 def test_dm_control_walk_reward_matches_on_identical_states(env, fns):
     ref = suite.load("walker", "walk", task_kwargs={"random": 2})
     states = _dm_states(B, 30, seed=2)
@@ -114,6 +124,7 @@ def test_dm_control_walk_reward_matches_on_identical_states(env, fns):
         assert float(terms["reward"][i]) == pytest.approx(ref.task.get_reward(ref.physics), abs=1e-5)
 
 
+@oracle
 def test_trajectories_match_dm_control_from_identical_starts(env, fns):
     refs = [suite.load("walker", "walk", task_kwargs={"random": 10 + i}) for i in range(B)]
     starts = [r.reset() for r in refs]
@@ -149,6 +160,7 @@ def test_contact_limit_reaches_the_solver(fast, fast4):
         envs.make("walker-walk", physics=dataclasses.replace(PHYSICS_PRESETS["fast4"], max_contact_points=0))
 
 
+@oracle
 @pytest.mark.parametrize("physics", ["reference", "fast", "fast4"])
 def test_return_statistics_match_dm_control(request, physics):
     env, fns = (request.getfixturevalue("env"), request.getfixturevalue("fns")) \
@@ -196,13 +208,18 @@ def test_step_runs_finite_and_limits_time(fast):
     np.testing.assert_array_equal(state.info["truncation"], np.ones(B))
 
 
-@pytest.mark.parametrize("bad_value", [np.nan, 1e12])  # NaN, or beyond MuJoCo's mjMAXVAL
-def test_simulator_nan_ends_the_episode_safely(fast, bad_value):
+@pytest.mark.parametrize("where,bad_value", [("qvel", np.nan), ("qvel", 1e12),  # beyond mjMAXVAL
+                                              ("action", np.nan)])  # a diverged policy's output
+def test_simulator_nan_ends_the_episode_safely(fast, where, bad_value):
     env, fns = fast
     state = fns["reset"](jax.random.split(jax.random.PRNGKey(0), B))
-    bad = state.pipeline_state.qvel.at[1, 4].set(bad_value)
-    state = state.replace(pipeline_state=state.pipeline_state.replace(qvel=bad))
-    nxt = fns["step"](state, jnp.zeros((B, 6)))
+    action = jnp.zeros((B, 6))
+    if where == "qvel":
+        bad = state.pipeline_state.qvel.at[1, 4].set(bad_value)
+        state = state.replace(pipeline_state=state.pipeline_state.replace(qvel=bad))
+    else:
+        action = action.at[1, 2].set(bad_value)
+    nxt = fns["step"](state, action)
     assert np.isfinite(np.asarray(nxt.obs)).all() and np.isfinite(np.asarray(nxt.reward)).all()
     np.testing.assert_array_equal(nxt.info["nan"], [0, 1, 0, 0])
     np.testing.assert_array_equal(nxt.done, [0, 1, 0, 0])

@@ -1,0 +1,68 @@
+"""Inconsistent configs and layouts are refused at construction, each with a message that says
+what is wrong (no compile: these run in milliseconds)."""
+
+import dataclasses
+
+import pytest
+
+import train
+from rme_jax import ppo, sharding
+from rme_jax.encoder import EncoderConfig
+from rme_jax.sensors import Sensor, SensorLayout
+from rme_jax.tdmpc2 import Config as TDConfig
+
+
+def test_ppo_minibatches_must_divide_the_rollout_batch():
+    with pytest.raises(ValueError, match=r"num_envs \* rollouts_per_iteration = 24 is not divisible "
+                                         r"by num_minibatches = 5"):
+        ppo.Config(num_envs=8, rollouts_per_iteration=3, num_minibatches=5)
+    ppo.Config(num_envs=8, rollouts_per_iteration=3, num_minibatches=4)  # 24 / 4: accepted
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("mask_source", "replay", "mask_source must be one of"),
+    ("eval_action", "best", "eval_action must be one of"),
+    ("latent_dim", 20, "latent_dim 20 is not a multiple of simnorm_dim 8"),
+    ("num_elites", 0, r"num_elites must lie in \[1, num_samples\]"),
+    ("num_pi_trajs", 512, r"num_pi_trajs must lie in \[0, num_samples\)"),
+    ("num_q", 1, "num_q must be at least 2"),
+])
+def test_tdmpc2_config_checks(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(TDConfig(), **{field: value})
+
+
+def test_encoder_heads_must_divide_the_model_width():
+    with pytest.raises(ValueError, match="d_model 30 is not divisible by num_heads 4"):
+        EncoderConfig(d_model=30, num_heads=4)
+
+
+def test_layouts_are_validated():
+    a, b = Sensor("a", (0,)), Sensor("b", (1,))
+    with pytest.raises(ValueError, match="duplicate sensor names"):
+        SensorLayout((a, Sensor("a", (1,))), 2)
+    with pytest.raises(ValueError, match=r"must cover 0..2 exactly once, got \[0, 1\]"):
+        SensorLayout((a, b), 3)
+    with pytest.raises(ValueError, match="at least one droppable sensor"):
+        SensorLayout((Sensor("a", (0,), droppable=False),), 1)
+    for name in ("none", "all", "each"):  # the failure-spec keywords
+        with pytest.raises(ValueError, match="sensor names may not be one of"):
+            SensorLayout((a, Sensor(name, (1,))), 2)
+    assert SensorLayout((a, b), 2).droppable_names == ("a", "b")
+
+
+def test_sharding_asks_for_devices_that_exist_and_an_even_split():
+    with pytest.raises(ValueError, match="asked for 64 devices, 1 present"):
+        sharding.make_mesh(64)
+    assert sharding.make_mesh(1) is None
+    sharding.check_divisible(7, None)  # one device: anything goes
+
+
+def test_env_set_needs_a_known_field_and_an_equals_sign():
+    with pytest.raises(SystemExit, match="--env-set expects FIELD=VALUE, got 'episode_length'"):
+        train._parse_env_sets("walker-walk", ["episode_length"])
+    with pytest.raises(SystemExit, match="unknown field 'legs' of .*; valid: .*episode_length"):
+        train._parse_env_sets("walker-walk", ["legs=3"])
+    with pytest.raises(SystemExit, match="unknown physics preset 'warp'"):
+        train._parse_env_sets("walker-walk", ["physics=warp"])
+    assert train._parse_env_sets("walker-walk", ["episode_length=7"]) == {"episode_length": 7}
