@@ -129,6 +129,32 @@ def test_walker_run_resumed_equals_uninterrupted(tmp_path):
     assert Checkpointed(b_dir) == [1, 2]
 
 
+def test_ctrl_c_saves_the_last_completed_chunk_and_the_run_resumes(tmp_path, monkeypatch):
+    cfg = tiny_ppo(num_envs=8, unroll_length=5, iterations=6, chunk_iterations=1)
+    spec = driver.RunSpec(env="probe-reach", algo="ppo", algo_config=cfg, checkpoint_every=3)
+    run = str(tmp_path / "run")
+    calls = []
+    real = driver._update_bar
+
+    def interrupt_at_the_second_chunk(*a):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a)
+
+    monkeypatch.setattr(driver, "_update_bar", interrupt_at_the_second_chunk)
+    logged = []
+    with pytest.raises(KeyboardInterrupt):
+        driver.run(spec, run, progress=False, log=logged.append)
+    # no save was due (every 3rd chunk): the handler saved iteration 2 and says how to go on
+    assert Checkpointed(run) == [2]
+    assert "latest checkpoint is iteration 2" in logged[-1] and "--resume" in logged[-1]
+    monkeypatch.setattr(driver, "_update_bar", real)
+    driver.run(spec, run, resume=True, progress=False, log=logged.append)
+    assert [r["iteration"] for r in Rows(run)] == [1, 2, 3, 4, 5, 6]
+    assert Checkpointed(run) == [2, 5, 6]
+
+
 def test_background_compiled_evaluation_equals_the_jitted_one():
     cfg = ppo.Config(num_envs=8, unroll_length=10, rollouts_per_iteration=2, num_minibatches=2,
                      update_epochs=2, eval_envs=4,
