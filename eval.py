@@ -93,6 +93,7 @@ def _main(args, gl_note) -> int:
         episode_length=args.episode_length, deterministic=not args.stochastic,
         policy_seed=None if args.policy_seed == "all" else int(args.policy_seed))
     run = fe.load_run(args.run, args.checkpoint_step, args.env)
+    settings.check_for(run.env)
     failures = fe.parse_failures(run.env.layout, args.fail)
     print(f"run {run.run_dir} ({run.spec.env}, {run.label}), checkpoint step {run.step}", file=sys.stderr)
 
@@ -123,6 +124,8 @@ def _main(args, gl_note) -> int:
 
     tag = args.tag or fe.report_tag(args.fail, settings, imputer.cfg.name if imputer else None)
     paths = fe.write_report(result, args.out_dir or run.run_dir, tag)
+    if "previous" in paths:
+        print(f"an earlier eval with tag {tag!r} was moved to {paths.pop('previous')}", file=sys.stderr)
     print(markdown_table(result["rows"], fe.ROW_COLS, fe.ROW_HEADERS))
     s = result["summary"]
     if "min" in s:

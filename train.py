@@ -143,7 +143,7 @@ def main(argv=None, started_at: float | None = None) -> int:
                    started_at=started_at)
     except KeyboardInterrupt:
         return 130
-    except (driver.CheckpointError, driver.TrainingDiverged) as e:
+    except (driver.CheckpointError, driver.TrainingDiverged, driver.RunLogError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"done: {run_dir}", file=sys.stderr)

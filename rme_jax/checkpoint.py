@@ -47,6 +47,7 @@ class Checkpointer:
 
     def save(self, step: int, state: Any, meta: dict[str, Any]) -> None:
         meta = dict(meta, signature=tree_signature(state), step=int(step))
+        self._manager.reload()  # the directory may have changed since (a resume sets steps aside)
         self._manager.save(int(step), args=ocp.args.Composite(
             state=ocp.args.StandardSave(_payload(state)), meta=ocp.args.JsonSave(meta)), force=True)
         self._manager.wait_until_finished()

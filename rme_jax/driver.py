@@ -27,7 +27,7 @@ from rme_jax import config as config_lib
 from rme_jax.checkpoint import CheckpointError, Checkpointer
 from rme_jax.evaluation import make_evaluator
 from rme_jax import sharding
-from rme_jax.runlog import MetricsLog, read_json, write_json_atomic
+from rme_jax.runlog import MetricsLog, RunLogError, read_json, write_json_atomic  # noqa: F401
 from rme_jax.sensors import UnknownNameError
 
 ALGOS = {"ppo": "rme_jax.ppo", "tdmpc2": "rme_jax.tdmpc2"}
@@ -156,6 +156,9 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     portable = Checkpointer(os.path.join(run_dir, PORTABLE_DIR), max_to_keep=1) if transient else None
     agent_params = jax.jit(jax.vmap(trainer.agent_params))
     metrics_log = MetricsLog(run_dir)
+    if metrics_log.torn:
+        log(f"the last line of {metrics_log.jsonl} was cut off (a killed process); it was moved to "
+            f"{metrics_log.torn} (the iterations after the latest checkpoint are trained again)")
     meta_base = checkpoint_meta(spec)
     keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
     mesh = sharding.make_mesh(devices)
@@ -307,6 +310,8 @@ def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: M
         sub = os.path.join(dest, os.path.relpath(c.directory, run_dir))
         os.makedirs(sub, exist_ok=True)
         os.replace(os.path.join(c.directory, str(step)), os.path.join(sub, str(step)))
+    for c in {id(c): c for c, _ in later}.values():
+        c.steps()  # re-reads the directory: the managers forget the moved steps
     return dest
 
 

@@ -155,7 +155,7 @@ class RME(nn.Module):
                  image_mask=None, train: bool = False):
         lead = obs.shape[:-1]
         obs, mask = _flatten(obs, lead), _flatten(mask, lead)
-        masked = obs * self.layout.expand(mask)
+        masked = self.layout.zero_failed(obs, mask)
         d = self.cfg.d_model
         if self.cfg.kind == "rme":
             tokens = [MLP(self.cfg.hidden, d, norm_output=True, name="proprio")(
@@ -198,7 +198,7 @@ class MaskedMLP(nn.Module):
     def __call__(self, obs, mask, images=None, image_mask=None, train: bool = False):
         if images:
             raise ValueError(f"encoder {self.cfg.kind!r} takes no images; use 'rme'")
-        x = obs * self.layout.expand(mask)
+        x = self.layout.zero_failed(obs, mask)
         if self.cfg.kind == "mlp-sd":
             x = jnp.concatenate([x, mask], -1)
         rate = self.cfg.netdrop_rate if self.cfg.kind == "mlp-netdrop" else 0.0

@@ -50,7 +50,7 @@ def corrupt(obs, mask, active, layout, mode: str = "dead", noise_std=0.0, key=No
     failed = jnp.where(active[:, None], mask, 1.0)
     keep = layout.expand(failed).astype(obs.dtype)
     if mode == "dead":
-        return obs * keep, failed
+        return layout.zero_failed(obs, failed), failed
     if mode != "noisy":
         raise ValueError(f"unknown failure mode {mode!r}; valid: {', '.join(MODES)}")
     std = jnp.broadcast_to(jnp.asarray(noise_std, obs.dtype), obs.shape[:1])[:, None]

@@ -155,6 +155,26 @@ class EvalSettings:
     deterministic: bool = True
     policy_seed: int | None = 0  # trained seed to evaluate; None: every trained seed
 
+    def __post_init__(self):
+        if self.episodes < 1 or self.seeds < 1:
+            raise ValueError(f"--episodes and --seeds must be >= 1, got {self.episodes} and {self.seeds}")
+        if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ValueError(f"--noise-std must be a finite number >= 0, got {self.noise_std}")
+        if self.episode_length is not None and self.episode_length < 1:
+            raise ValueError(f"--episode-length must be >= 1, got {self.episode_length}")
+
+    def check_for(self, env) -> None:
+        """Settings that only make sense against the env: episodes no longer than the env's own
+        (it ends them there), and a failure onset inside the episode (else it never happens)."""
+        limit = env.config.episode_length
+        if self.episode_length is not None and self.episode_length > limit:
+            raise ValueError(f"--episode-length {self.episode_length} is longer than the env's "
+                             f"episodes ({limit} agent steps), which end there")
+        length = self.episode_length or limit
+        if self.fail_at_step != evaluation.RANDOM_FAIL_STEP and self.fail_at_step >= length:
+            raise ValueError(f"--fail-at-step {self.fail_at_step} is at or past the end of the "
+                             f"{length}-step episodes: the failure would never happen")
+
     def keys(self):
         return jax.random.split(jax.random.PRNGKey(self.seed), self.seeds)
 
@@ -344,17 +364,50 @@ def write_report(result: dict[str, Any], out_dir: str, tag: str) -> dict[str, st
     os.makedirs(out_dir, exist_ok=True)
     base = os.path.join(out_dir, f"eval_{tag}")
     paths = {"json": base + ".json", "md": base + ".md", "png": base + ".png"}
+    moved = _keep_previous_report(out_dir, f"eval_{tag}")
     data = {k: v for k, v in result.items() if k != "arrays"}
     data["returns"] = np.asarray(result["arrays"]["return"]).tolist()
     write_json_atomic(paths["json"], data)
-    with open(paths["md"], "w") as f:
-        f.write(markdown_report(result))
-    plot_failures(result["rows"], paths["png"], result.get("title", ""))
+    def write_md(path):
+        with open(path, "w") as f:
+            f.write(markdown_report(result))
+
+    _write_atomic(paths["md"], write_md)
+    _write_atomic(paths["png"], lambda path: plot_failures(result["rows"], path, result.get("title", "")))
     if result.get("imputation_curves"):
         paths["imputation_png"] = base + "_imputation.png"
-        imp.plot_error_curves({n: c["mse"] for n, c in result["imputation_curves"].items()},
-                              paths["imputation_png"], result.get("title", ""))
+        _write_atomic(paths["imputation_png"], lambda path: imp.plot_error_curves(
+            {n: c["mse"] for n, c in result["imputation_curves"].items()}, path, result.get("title", "")))
+    if moved:
+        paths["previous"] = moved
     return paths
+
+
+REPORT_SUFFIXES = (".json", ".md", ".png", "_imputation.png")
+
+
+def _keep_previous_report(out_dir: str, name: str) -> str | None:
+    """An earlier report of the same tag is moved, whole, to eval_history/<name>-<its time>/
+    (never overwritten: its settings may differ). -> that directory, or None."""
+    old = [name + s for s in REPORT_SUFFIXES if os.path.exists(os.path.join(out_dir, name + s))]
+    if not old:
+        return None
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(os.path.getmtime(os.path.join(out_dir, old[0]))))
+    dest = os.path.join(out_dir, "eval_history", f"{name}-{stamp}")
+    while os.path.exists(dest):
+        dest += "+"
+    os.makedirs(dest)
+    for f in old:
+        os.replace(os.path.join(out_dir, f), os.path.join(dest, f))
+    return dest
+
+
+def _write_atomic(path: str, write) -> None:
+    """``write(tmp_path)`` then rename onto ``path``: a crash leaves no half-written file."""
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp{ext}"  # keeps the extension (matplotlib picks the format from it)
+    write(tmp)
+    os.replace(tmp, path)
 
 
 def markdown_report(result: dict[str, Any]) -> str:

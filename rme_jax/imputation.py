@@ -114,7 +114,7 @@ class Imputer:
     def predict_normalized(self, params, window, mask):
         """window [B, H, O] raw, mask [B, K] -> prediction [B, O] in normalised units."""
         z = (window - params["mean"]) / params["std"]
-        z = z * self.layout.expand(mask)[:, None, :]
+        z = self.layout.zero_failed(z, mask[:, None, :])
         return self.net.apply(params["net"], z, mask)
 
     def predict(self, params, window, mask):
@@ -393,7 +393,7 @@ def fill_step(imputer: Imputer, params, history, obs, mask, reset):
     [B, O] the true observation; mask [B, K]; reset [B] bool: obs starts an episode (the window
     is then filled with it). -> (new history, the observation with failed entries imputed)."""
     keep = imputer.layout.expand(mask)
-    seen = obs * keep
+    seen = imputer.layout.zero_failed(obs, mask)
     history = jnp.concatenate([history[:, 1:], seen[:, None]], axis=1)
     history = jnp.where(reset[:, None, None], jnp.broadcast_to(seen[:, None], history.shape), history)
     predicted = imputer.predict(params, history, mask)
@@ -463,7 +463,7 @@ def make_error_curve(env, agent: ImputingAgent, num_episodes: int,
 
         def body(c, k):
             state, carry, alive, first = c
-            action, carry = agent.act(params, state.obs * (1.0 - failed), mask, carry, first, k,
+            action, carry = agent.act(params, layout.zero_failed(state.obs, mask), mask, carry, first, k,
                                       deterministic)
             sq = failed * (carry.filled - state.obs) ** 2
             w = alive / jnp.maximum(alive.sum(), 1.0)

@@ -115,4 +115,4 @@ def apply_mask(obs: jax.Array, mask: jax.Array, layout: SensorLayout) -> tuple[j
         raise ValueError(f"observation has {obs.shape[-1]} entries, layout expects {layout.obs_size}")
     if mask.shape[-1] != layout.num_droppable:
         raise ValueError(f"mask has {mask.shape[-1]} entries, layout has {layout.num_droppable} droppable sensors")
-    return obs * layout.expand(mask).astype(obs.dtype), mask
+    return layout.zero_failed(obs, mask), mask

@@ -34,6 +34,34 @@ def new_run_dir(env: str, algo: str, encoder: str, root: str = RUNS_DIR) -> str:
     return path
 
 
+class RunLogError(RuntimeError):
+    """A metrics log that cannot be read safely (a damaged line inside it)."""
+
+
+def _read_rows(path: str) -> tuple[list[dict[str, Any]], str | None]:
+    """The rows of a metrics JSONL. A last line cut off mid-write (a killed process) is moved to
+    ``<path>.torn`` and the file rewritten without it; a damaged line before the end is an
+    error (rows after it would be misread). -> (rows, path of the torn line or None)."""
+    with open(path) as f:
+        lines = [line for line in f.read().split("\n") if line.strip()]
+    rows = []
+    for i, line in enumerate(lines):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            if i < len(lines) - 1:
+                raise RunLogError(f"{path}: line {i + 1} of {len(lines)} is damaged ({e}); "
+                                  f"repair or remove it to continue this run") from e
+            torn = path + ".torn"
+            with open(torn, "a") as t:
+                t.write(line + "\n")
+            with open(path + ".tmp", "w") as f:
+                f.writelines(json.dumps(r) + "\n" for r in rows)
+            os.replace(path + ".tmp", path)
+            return rows, torn
+    return rows, None
+
+
 def latest_run_dir(root: str = RUNS_DIR) -> str:
     if not os.path.isdir(root):
         raise FileNotFoundError(f"no runs directory {root!r}; train first (python train.py)")
@@ -63,9 +91,9 @@ class MetricsLog:
         self.run_dir = run_dir
         self.jsonl = os.path.join(run_dir, "metrics.jsonl")
         self.rows: list[dict[str, Any]] = []
+        self.torn: str | None = None  # where a cut-off last line was kept, if there was one
         if os.path.exists(self.jsonl):
-            with open(self.jsonl) as f:
-                self.rows = [json.loads(line) for line in f if line.strip()]
+            self.rows, self.torn = _read_rows(self.jsonl)
         self._tb = None
         if tensorboard:
             try:

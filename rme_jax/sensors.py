@@ -122,6 +122,14 @@ class SensorLayout:
         ones = xp.ones(mask.shape[:-1] + (1,), dtype=mask.dtype)
         return xp.concatenate([mask, ones], axis=-1)[..., self.dim_owner]
 
+    def zero_failed(self, obs, mask):
+        """obs [..., obs_size] with the entries of failed sensors set to 0 (``mask`` [..., K]).
+
+        A select, not a product: a failed sensor may read NaN or inf, and NaN * 0 is NaN."""
+        keep = self.expand(mask) > 0.5
+        xp = np if isinstance(obs, np.ndarray) and isinstance(keep, np.ndarray) else _array_module(None)
+        return xp.where(keep, obs, xp.zeros((), obs.dtype))
+
     def full_mask(self, dtype=np.float32) -> np.ndarray:
         return np.ones((self.num_droppable,), dtype=dtype)
 

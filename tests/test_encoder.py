@@ -29,6 +29,8 @@ def test_failed_sensor_values_never_reach_the_output(kind):
     out = enc.apply(params, obs, mask)
     out_failed_changed = enc.apply(params, jnp.where(failed, obs + noise, obs), mask)
     np.testing.assert_array_equal(out, out_failed_changed)
+    for bad in (jnp.nan, jnp.inf):  # a broken sensor may read NaN or inf: NaN * 0 would leak
+        np.testing.assert_array_equal(out, enc.apply(params, jnp.where(failed, bad, obs), mask))
     # ... while a change in a present sensor does change it (the check above can fail).
     out_present_changed = enc.apply(params, jnp.where(failed, obs, obs + noise), mask)
     assert np.abs(out - out_present_changed).max() > 1e-3

@@ -131,6 +131,9 @@ def test_noisy_sensors_change_returns_and_zero_noise_does_not(loaded):
                                     run.env.layout, "dead")
     np.testing.assert_array_equal(seen[:, 0], [0.0, 3.0])
     np.testing.assert_array_equal(mask[:, 0], [0.0, 1.0])
+    seen_nan, _ = evaluation.corrupt(obs.at[0, 0].set(jnp.nan), jnp.broadcast_to(target, (2, 3)),
+                                     jnp.array([True, False]), run.env.layout, "dead")
+    np.testing.assert_array_equal(seen_nan, seen)  # a dead sensor reading NaN is zeroed too
 
 
 def test_noisy_mid_episode_cli_tags_its_files(probe_run):
@@ -172,6 +175,32 @@ def test_bad_flags_and_paths_say_what_is_wrong(probe_run, tmp_path):
         eval_cli.main(["--run", probe_run, "--policy-seed", "3", "--episodes", "2"])
     with pytest.raises(SystemExit, match="no checkpoint at step 999"):
         eval_cli.main(["--run", probe_run, "--checkpoint-step", "999", "--episodes", "2"])
+    for flags, message in ((["--episodes", "0"], "--episodes and --seeds must be >= 1"),
+                           (["--seeds", "0"], "--episodes and --seeds must be >= 1"),
+                           (["--mode", "noisy", "--noise-std", "nan"], "--noise-std must be a finite"),
+                           (["--noise-std", "-1"], "--noise-std must be a finite"),
+                           (["--episode-length", "0"], "--episode-length must be >= 1"),
+                           (["--episode-length", "400"], "longer than the env's episodes \\(20"),
+                           (["--fail-at-step", "20"], "at or past the end of the 20-step episodes"),
+                           (["--episode-length", "10", "--fail-at-step", "10"], "10-step episodes")):
+        with pytest.raises(SystemExit, match=message):
+            eval_cli.main(["--run", probe_run, "--fail", "target"] + flags)
+
+
+def test_an_eval_of_the_same_tag_keeps_the_earlier_one(probe_run, tmp_path, capsys):
+    out = str(tmp_path / "out")
+    common = ["--run", probe_run, "--fail", "target", "--seeds", "1", "--out-dir", out]
+    assert eval_cli.main(common + ["--episodes", "4"]) == 0
+    first = json.load(open(os.path.join(out, "eval_target.json")))
+    capsys.readouterr()
+    assert eval_cli.main(common + ["--episodes", "2"]) == 0
+    assert "an earlier eval with tag 'target' was moved to" in capsys.readouterr().err
+    assert json.load(open(os.path.join(out, "eval_target.json")))["settings"]["episodes"] == 2
+    (kept,) = os.listdir(os.path.join(out, "eval_history"))
+    kept = os.path.join(out, "eval_history", kept)
+    assert sorted(os.listdir(kept)) == ["eval_target.json", "eval_target.md", "eval_target.png"]
+    assert json.load(open(os.path.join(kept, "eval_target.json"))) == first
+    assert not [f for f in os.listdir(out) if ".tmp" in f]
 
 
 def test_the_default_run_is_the_latest_one(tmp_path):

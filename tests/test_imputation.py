@@ -111,6 +111,12 @@ def test_imputing_agent_fills_only_failed_entries_and_hides_the_failure(probe_da
     np.testing.assert_array_equal(out[1, :3], obs[1])
     np.testing.assert_array_equal(out[:, 3:], 1.0)  # the base policy is told nothing failed
     np.testing.assert_array_equal(carry.history[:, -1], obs * env.layout.expand(mask))
+    # a failed sensor that reads NaN changes nothing: it is never seen
+    broken = obs.at[0, 2].set(jnp.nan)
+    out2, carry2 = agent.act(p, broken, mask, agent.init_carry(p, 2), jnp.array([True, True]),
+                             jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(out2, out)
+    np.testing.assert_array_equal(carry2.history, carry.history)
 
 
 def test_error_curve_is_per_step_and_zero_without_failure(probe_data):

@@ -116,5 +116,13 @@ def test_apply_mask_zeroes_exactly_the_failed_entries():
     zero = set(WALKER.sensor("torso").indices) | set(WALKER.sensor("left_leg").indices)
     for i in range(24):
         assert (masked[i] == 0) == (i in zero)
+    # a failed sensor that reads NaN / inf is zeroed too (a product would keep the NaN)
+    broken = obs.at[jnp.array(sorted(zero))].set(jnp.nan).at[0].set(jnp.inf)
+    np.testing.assert_array_equal(masks.apply_mask(broken, jnp.asarray(
+        masks.failure_mask(WALKER, "torso,left_leg")), WALKER)[0], masked)
+    np.testing.assert_array_equal(WALKER.zero_failed(np.asarray(broken), masks.failure_mask(
+        WALKER, "torso,left_leg")), masked)  # numpy in, numpy out
+    with pytest.raises(ValueError, match="mask has 6 entries"):
+        masks.apply_mask(obs, jnp.ones(6), WALKER)
     with pytest.raises(ValueError, match="layout expects"):
         masks.apply_mask(jnp.ones(23), jnp.ones(7), WALKER)

@@ -3,13 +3,14 @@
 import dataclasses
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
 import pytest
 
 import train
-from rme_jax import driver, ppo
+from rme_jax import driver, ppo, runlog
 from rme_jax.encoder import EncoderConfig
 
 TINY_FLAGS = ["--num-envs", "8", "--unroll-length", "10", "--rollouts-per-iteration", "2",
@@ -153,6 +154,29 @@ def test_ctrl_c_saves_the_last_completed_chunk_and_the_run_resumes(tmp_path, mon
     driver.run(spec, run, resume=True, progress=False, log=logged.append)
     assert [r["iteration"] for r in Rows(run)] == [1, 2, 3, 4, 5, 6]
     assert Checkpointed(run) == [2, 5, 6]
+
+
+def test_a_cut_off_metrics_line_is_kept_aside_and_the_run_resumes(tmp_path):
+    cfg = tiny_ppo(num_envs=8, unroll_length=5, iterations=3, chunk_iterations=1)
+    spec = driver.RunSpec(env="probe-reach", algo="ppo", algo_config=cfg)
+    run = str(tmp_path / "run")
+    driver.run(spec, run, max_chunks=2, progress=False)
+    path = os.path.join(run, "metrics.jsonl")
+    text = open(path).read()
+    open(path, "w").write(text[:-40])  # killed while writing row 2, so before its save
+    shutil.rmtree(os.path.join(run, "checkpoints", "2"))
+    logged = []
+    driver.run(spec, run, resume=True, progress=False, log=logged.append)
+    assert any("was cut off" in m for m in logged)
+    assert [r["iteration"] for r in Rows(run)] == [1, 2, 3]
+    assert open(path + ".torn").read() == text.splitlines()[1][:-39] + "\n"
+    # a damaged line inside the log is an error that names it; nothing is rewritten
+    lines = open(path).read().splitlines()
+    open(path, "w").write("\n".join([lines[0], "{oops", *lines[1:]]) + "\n")
+    before = open(path).read()
+    with pytest.raises(runlog.RunLogError, match="line 2 of 4 is damaged"):
+        driver.run(spec, run, resume=True, progress=False)
+    assert open(path).read() == before
 
 
 def test_background_compiled_evaluation_equals_the_jitted_one():
