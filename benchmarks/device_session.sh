@@ -9,7 +9,8 @@
 set -u
 FINAL=${OUT:-/tmp/out}
 OUT=${STAGE:-/tmp/stage}   # everything is staged here and returned as one archive (the tool returns <= 8 files)
-mkdir -p "$OUT" "$FINAL"
+# a fresh stage per call: on a warm machine the last call's files must not come back as this one's
+rm -rf "$OUT"; mkdir -p "$OUT" "$FINAL"
 pack() { tar czf "$FINAL/results.tgz.tmp" -C "$OUT" . && mv "$FINAL/results.tgz.tmp" "$FINAL/results.tgz"; }
 trap 'pack; ls -la "$OUT"' EXIT
 # NO_INSTALL=1: use the installed packages (a dry run of the steps on a CPU machine)
@@ -32,15 +33,19 @@ resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run wi
   [ -d "$2" ] || return
   local last b tmp=/tmp/resumable.tar
   last=$(latest_ckpt "$2"); b=$(basename "$2")
-  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" --exclude="$b/set_aside/*/checkpoints" "$b" && gzip -c $tmp > "$FINAL/$1-run.tgz" &&
+  # each archive is written under a .tmp name and renamed in place: a call cut off mid-write
+  # never returns a truncated NAME-run.tgz (whose unpacking would damage runs/gpu/NAME)
+  local part="$FINAL/$1-run.tgz.tmp"
+  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" --exclude="$b/set_aside/*/checkpoints" "$b" &&
+   gzip -c $tmp > "$part" && mv "$part" "$FINAL/$1-run.tgz" &&
    if [ -n "$last" ]; then
-     tar rf $tmp "$b/checkpoints/$last" && gzip -c $tmp > /tmp/resumable-full.tgz &&
-     if [ "$(stat -c %s /tmp/resumable-full.tgz)" -le ${MAX_RETURN_BYTES:-16000000} ]; then
-       mv /tmp/resumable-full.tgz "$FINAL/$1-run.tgz"
+     tar rf $tmp "$b/checkpoints/$last" && gzip -c $tmp > "$part" &&
+     if [ "$(stat -c %s "$part")" -le ${MAX_RETURN_BYTES:-16000000} ]; then
+       mv "$part" "$FINAL/$1-run.tgz"
      else
        echo "$1: full checkpoint too large to return; the archive holds the portable export"
      fi
-   fi); rm -f $tmp /tmp/resumable-full.tgz
+   fi); rm -f $tmp "$part"
   if [ "$(stat -c %s "$FINAL/$1-run.tgz")" -gt ${MAX_RETURN_BYTES:-16000000} ]; then
     echo "$1: even without checkpoints the run is too large to return; it resumes only on this" \
       "warm machine ($RUNS/$1)"; rm -f "$FINAL/$1-run.tgz"
@@ -60,7 +65,9 @@ train_step() {
   local mins=$(awk "BEGIN{print ($limit - 45) / 60}")
   if [ -n "$(saved_state "$RUNS/$step")" ] || [ -n "$(saved_state "runs/gpu/$step")" ]; then
     if [ -z "$(saved_state "$RUNS/$step")" ]; then
-      mkdir -p $RUNS && rm -rf "$RUNS/$step" && cp -r "runs/gpu/$step" "$RUNS/$step"
+      # (a device copy without a saved state is moved aside, never deleted)
+      mkdir -p $RUNS && { [ ! -e "$RUNS/$step" ] || mv "$RUNS/$step" "$RUNS/$step.unfinished-$(date +%s)"; } &&
+        cp -r "runs/gpu/$step" "$RUNS/$step"
     fi
     timeout "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${RESUME_FLAGS:-}
   else
