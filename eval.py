@@ -63,8 +63,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--imputer", default=None, metavar="PATH",
                    help="imputer directory to load, or where to cache a trained one "
                         "(default: RUN_DIR/imputer_<arch>-h<history>[-data-<data run>])")
-    p.add_argument("--imputer-arch", default="mlp", choices=imp.IMPUTER_ARCHS)
-    p.add_argument("--imputer-history", type=int, default=10, help="observations in its window")
+    p.add_argument("--imputer-arch", default=None, choices=imp.IMPUTER_ARCHS, help="(default mlp)")
+    p.add_argument("--imputer-history", type=int, default=None,
+                   help="observations in its window (default 10)")
     p.add_argument("--imputer-data", default=None, metavar="RUN_DIR",
                    help="run whose policy collects the imputer's training data (default: --run)")
     p.add_argument("--imputer-episodes", type=int, default=200, help="episodes of training data")
@@ -87,6 +88,9 @@ def main(argv=None) -> int:
 
 
 def _main(args, gl_note) -> int:
+    for flag, path in (("--out-dir", args.out_dir), ("--imputer", args.imputer)):
+        if path is not None and os.path.exists(path) and not os.path.isdir(path):
+            raise ValueError(f"{flag} {path!r} is a file; it must be a directory (or not exist yet)")
     settings = fe.EvalSettings(
         episodes=args.episodes, seeds=args.seeds, seed=args.seed, mode=args.mode,
         noise_std=args.noise_std, fail_at_step=fe.parse_fail_step(args.fail_at_step),
@@ -99,12 +103,13 @@ def _main(args, gl_note) -> int:
 
     agent, wrap, impute_info, imputer = None, None, None, None
     if args.impute == "learned":
-        cfg = imp.ImputerConfig(arch=args.imputer_arch, history=args.imputer_history,
-                                epochs=args.imputer_epochs)
+        given = {k: v for k, v in (("arch", args.imputer_arch), ("history", args.imputer_history))
+                 if v is not None}
+        cfg = imp.ImputerConfig(**given, epochs=args.imputer_epochs)
         data_run = fe.load_run(args.imputer_data, env=run.spec.env) if args.imputer_data else None
         imputer, imputer_params, info = fe.learned_imputer(
             run, cfg, args.imputer, data_run, args.imputer_episodes, args.seed,
-            log=lambda m: print(m, file=sys.stderr))
+            log=lambda m: print(m, file=sys.stderr), requested=tuple(given))
         agent = imp.ImputingAgent(run.agent, imputer)
         wrap = lambda p: {"policy": p, "imputer": imputer_params}  # noqa: E731
         impute_info = {"arch": imputer.cfg.arch, "history": imputer.cfg.history,
@@ -122,6 +127,16 @@ def _main(args, gl_note) -> int:
         result["commandability"], result["commandability_note"] = fe.commandability(
             run, failures, settings, agent, wrap)
 
+    notes = []
+    if settings.policy_seed is None and (imputer is not None or result.get("commandability") or args.video):
+        notes.append("the imputation curves, commandability tests and video use trained seed 0 only")
+    if settings.fail_at_step and result.get("commandability"):
+        notes.append("the commandability tests fail their sensors from the start (--fail-at-step "
+                     "applies to the returns only)")
+    if notes:
+        result["notes"] = notes
+        for n in notes:
+            print(f"note: {n}", file=sys.stderr)
     tag = args.tag or fe.report_tag(args.fail, settings, imputer.cfg.name if imputer else None)
     paths = fe.write_report(result, args.out_dir or run.run_dir, tag)
     if "previous" in paths:

@@ -160,6 +160,10 @@ def _setup(argv):
         raise SystemExit(f"unknown algorithm {base.algo!r}; valid: {', '.join(driver.ALGOS)}")
     algo_mod = driver.algo_module(base.algo)
     args = _full_parser(algo_mod).parse_args(argv)
+    for flag, value, least in (("--checkpoint-every", args.checkpoint_every, 1),
+                               ("--num-seeds", args.num_seeds, 1), ("--devices", args.devices, 0)):
+        if value < least:
+            raise SystemExit(f"{flag} must be >= {least}, got {value}")
     overrides = {k: v for k, v in vars(args).items()
                  if k in config_lib.flatten_names(algo_mod.Config) and v is not None}
     if args.no_dropout:

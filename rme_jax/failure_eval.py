@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -298,19 +299,38 @@ def _commandability(make, tests, run, failures, settings, agent, wrap_params):
 # --- learned imputation ------------------------------------------------------------------------
 def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = None,
                     data_run: LoadedRun | None = None, episodes: int = 200, seed: int = 0,
-                    log=print):
+                    log=print, requested: tuple[str, ...] = ()):
     """-> (Imputer, params, info): loaded from ``path`` when it holds one, else trained on
     rollouts of ``data_run``'s policy (default: ``run``) and saved to ``path`` (default:
-    <run>/imputer_<arch>-h<H>, plus -data-<name of the data run> when that is another run)."""
+    <run>/imputer_<arch>-h<H>, plus -data-<name>-<hash of its absolute path> when the data
+    come from another run).
+
+    A loaded imputer must match what was asked: the ``requested`` fields of ``cfg`` (those the
+    user gave, e.g. ('arch', 'history')), and for a default path also the data run, its
+    checkpoint step, episodes and seed, else ImputerError (never a silent stand-in)."""
     data_run = data_run or run
-    if path is None:
-        same = os.path.abspath(data_run.run_dir) == os.path.abspath(run.run_dir)
-        suffix = "" if same else "-data-" + os.path.basename(os.path.normpath(data_run.run_dir))
+    data_abs = os.path.abspath(data_run.run_dir)
+    default_path = path is None
+    if default_path:
+        same = data_abs == os.path.abspath(run.run_dir)
+        tag = hashlib.sha1(data_abs.encode()).hexdigest()[:6]
+        suffix = "" if same else f"-data-{os.path.basename(data_abs)}-{tag}"
         path = os.path.join(run.run_dir, f"imputer_{cfg.name}{suffix}")
+    want_meta = {"data_run_abs": data_abs, "data_step": data_run.step, "episodes": episodes, "seed": seed}
     if os.path.isfile(os.path.join(path, "imputer.json")):
         loaded = imp.load_imputer(path, run.env.layout, run.spec.env)
-        log(f"imputer: loaded {path} (trained {loaded[2]['config']['epochs']} epochs on "
-            f"{loaded[2]['meta'].get('data_run')}; delete it to retrain)")
+        have_cfg, meta = loaded[2]["config"], loaded[2]["meta"]
+        diffs = [f"{k}: asked {getattr(cfg, k)!r}, it has {have_cfg.get(k)!r}" for k in requested
+                 if have_cfg.get(k) != getattr(cfg, k)]
+        if default_path:  # a cache: it must be the imputer these settings would train
+            diffs += [f"{k}: asked {v!r}, it has {meta.get(k)!r}" for k, v in want_meta.items()
+                      if meta.get(k) != v]
+        if diffs:
+            raise imp.ImputerError(f"the imputer in {path} is not the one asked for ("
+                                   + "; ".join(diffs) + "); give another --imputer path, or "
+                                   "delete it to retrain")
+        log(f"imputer: loaded {path} (trained {have_cfg['epochs']} epochs on "
+            f"{meta.get('data_run_abs', meta.get('data_run'))}; delete it to retrain)")
         return loaded
     if data_run.spec.env != run.spec.env:
         raise CheckpointError(f"imputer data run {data_run.run_dir} is {data_run.spec.env!r}, "
@@ -324,7 +344,7 @@ def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = N
     log(f"imputer: training {cfg.name}, learning rates {cfg.learning_rates}, {cfg.epochs} epochs")
     fit = imp.fit_imputer(imputer, data, k_fit, seed=seed)
     imp.save_imputer(path, imputer, fit, {"env": run.spec.env, "data_run": data_run.run_dir,
-                                          "episodes": episodes, "seed": seed})
+                                          **want_meta})
     log(f"imputer: lr {fit.learning_rate:g} (validation {fit.val_loss}), test loss "
         f"{fit.test_loss:.4g}; saved to {path}")
     return imp.load_imputer(path, run.env.layout, run.spec.env)
@@ -416,6 +436,7 @@ def markdown_report(result: dict[str, Any]) -> str:
     for k in ("run", "checkpoint_step", "settings", "impute"):
         if result.get(k) is not None:
             lines.append(f"- {k}: `{json.dumps(result[k]) if isinstance(result[k], dict) else result[k]}`")
+    lines += [f"- note: {n}" for n in result.get("notes", [])]
     t = result["timing"]
     lines += [f"- compile {t['compile_s']:.1f} s, run {t['run_s']:.2f} s", "",
               evaluation.markdown_table(result["rows"], ROW_COLS, ROW_HEADERS), ""]

@@ -380,8 +380,17 @@ def load_imputer(path: str, layout: SensorLayout, env: str | None = None):
                            f"{list(layout.droppable_names)} ({layout.obs_size})")
     imputer = Imputer(layout, config_lib.from_dict(ImputerConfig, info["config"]))
     like = imputer.init(jax.random.PRNGKey(0), jnp.zeros(layout.obs_size), jnp.ones(layout.obs_size))
-    with open(os.path.join(path, "params.msgpack"), "rb") as f:
-        params = flax.serialization.from_bytes(like, f.read())
+    params_path = os.path.join(path, "params.msgpack")
+    try:
+        with open(params_path, "rb") as f:
+            params = flax.serialization.from_bytes(like, f.read())
+    except Exception as e:  # missing, truncated, or not the parameters of this config
+        raise ImputerError(f"cannot read the imputer parameters {params_path!r} ({type(e).__name__}: "
+                           f"{str(e)[:200]})") from e
+    shapes = lambda t: [np.shape(x) for x in jax.tree.leaves(t)]  # noqa: E731
+    if shapes(params) != shapes(like):
+        raise ImputerError(f"the parameters in {params_path!r} do not fit the config in "
+                           f"{info_path!r} (another imputer's files?)")
     return imputer, params, info
 
 

@@ -175,7 +175,11 @@ def test_bad_flags_and_paths_say_what_is_wrong(probe_run, tmp_path):
         eval_cli.main(["--run", probe_run, "--policy-seed", "3", "--episodes", "2"])
     with pytest.raises(SystemExit, match="no checkpoint at step 999"):
         eval_cli.main(["--run", probe_run, "--checkpoint-step", "999", "--episodes", "2"])
-    for flags, message in ((["--episodes", "0"], "--episodes and --seeds must be >= 1"),
+    a_file = str(tmp_path / "a_file")
+    open(a_file, "w").write("x")
+    for flags, message in ((["--out-dir", a_file], "--out-dir .* is a file"),
+                           (["--impute", "learned", "--imputer", a_file], "--imputer .* is a file"),
+                           (["--episodes", "0"], "--episodes and --seeds must be >= 1"),
                            (["--seeds", "0"], "--episodes and --seeds must be >= 1"),
                            (["--mode", "noisy", "--noise-std", "nan"], "--noise-std must be a finite"),
                            (["--noise-std", "-1"], "--noise-std must be a finite"),
@@ -201,6 +205,35 @@ def test_an_eval_of_the_same_tag_keeps_the_earlier_one(probe_run, tmp_path, caps
     assert sorted(os.listdir(kept)) == ["eval_target.json", "eval_target.md", "eval_target.png"]
     assert json.load(open(os.path.join(kept, "eval_target.json"))) == first
     assert not [f for f in os.listdir(out) if ".tmp" in f]
+
+
+def test_learned_imputation_cli_caches_the_imputer_and_refuses_a_mismatch(probe_run, tmp_path, capsys):
+    run = str(tmp_path / "run")  # a copy: the cache is written into the run directory
+    shutil.copytree(probe_run, run)
+    cli = ["--run", run, "--fail", "none;target", "--episodes", "4", "--seeds", "1", "--impute", "learned",
+           "--imputer-episodes", "16", "--imputer-epochs", "2", "--imputer-history", "3"]
+    assert eval_cli.main(cli) == 0
+    first = json.load(open(os.path.join(run, "eval_none_target_impute-mlp-h3.json")))
+    assert first["impute"]["arch"] == "mlp" and first["impute"]["history"] == 3
+    cache = os.path.join(run, "imputer_mlp-h3")
+    meta = json.load(open(os.path.join(cache, "imputer.json")))["meta"]
+    assert meta["data_run_abs"] == os.path.abspath(run) and meta["episodes"] == 16
+    capsys.readouterr()
+    assert eval_cli.main(cli) == 0  # the same request: the cached imputer, the same returns
+    assert f"imputer: loaded {cache}" in capsys.readouterr().err
+    again = json.load(open(os.path.join(run, "eval_none_target_impute-mlp-h3.json")))
+    assert again["returns"] == first["returns"]
+    # another request must not be served from this cache
+    with pytest.raises(SystemExit, match=r"episodes: asked 8, it has 16"):
+        eval_cli.main(cli[:-5] + ["8"] + cli[-4:])
+    with pytest.raises(SystemExit, match=r"arch: asked 'lstm', it has 'mlp'"):
+        eval_cli.main(cli + ["--imputer", cache, "--imputer-arch", "lstm"])
+    # data from another run with the same name gets its own cache
+    other = str(tmp_path / "elsewhere" / "run")
+    shutil.copytree(probe_run, other)
+    assert eval_cli.main(cli + ["--imputer-data", other]) == 0
+    caches = sorted(d for d in os.listdir(run) if d.startswith("imputer_mlp-h3-data-run-"))
+    assert len(caches) == 1
 
 
 def test_the_default_run_is_the_latest_one(tmp_path):

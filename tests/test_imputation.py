@@ -1,6 +1,9 @@
 """Learned imputation: windows and splits by hand, a known linear relation learned, learning-rate
 selection by validation loss, the imputing agent's plumbing, saving, and the error curve."""
 
+import json
+import os
+import shutil
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -98,6 +101,17 @@ def test_imputing_agent_fills_only_failed_entries_and_hides_the_failure(probe_da
         imp.load_imputer(str(tmp_path / "imp"), env.layout, "walker-walk")
     with pytest.raises(imp.ImputerError, match="sensors"):
         imp.load_imputer(str(tmp_path / "imp"), envs.layout("walker-walk"))
+    # damaged or mismatched files name the path instead of a msgpack / flax traceback
+    info = json.load(open(tmp_path / "imp" / "imputer.json"))
+    info["config"]["lstm_size"] = 16
+    os.makedirs(tmp_path / "other")
+    json.dump(info, open(tmp_path / "other" / "imputer.json", "w"))
+    shutil.copy(tmp_path / "imp" / "params.msgpack", tmp_path / "other" / "params.msgpack")
+    with pytest.raises(imp.ImputerError, match="do not fit the config|cannot read"):
+        imp.load_imputer(str(tmp_path / "other"), env.layout)
+    open(tmp_path / "other" / "params.msgpack", "wb").write(b"\x00\x01garbage")
+    with pytest.raises(imp.ImputerError, match="cannot read the imputer parameters .*params.msgpack"):
+        imp.load_imputer(str(tmp_path / "other"), env.layout)
 
     agent = imp.ImputingAgent(EchoAgent(), loaded)
     p = {"policy": None, "imputer": params}

@@ -88,6 +88,10 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
         train.main(["--env", "probe-reach", "--impute", "mlp:ten", "--run-dir", str(tmp_path / "z")])
     with pytest.raises(SystemExit, match="not a run directory"):
         train.main(["--resume", str(tmp_path)])
+    for flag, least in (("--checkpoint-every", 1), ("--num-seeds", 1), ("--devices", 0)):
+        with pytest.raises(SystemExit, match=f"{flag} must be >= {least}, got -1"):
+            train.main(["--env", "probe-reach", flag, "-1", "--run-dir", str(tmp_path / "v")])
+    assert not os.path.exists(tmp_path / "v")  # refused before a run directory is made
     run = str(tmp_path / "r")
     assert train.main(["--env", "probe-reach", "--run-dir", run, "--steps", "160", "--max-chunks", "1"] + TINY_FLAGS) == 0
     with pytest.raises(SystemExit, match="cannot change"):
