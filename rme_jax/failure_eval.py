@@ -320,8 +320,9 @@ def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = N
     if os.path.isfile(os.path.join(path, "imputer.json")):
         loaded = imp.load_imputer(path, run.env.layout, run.spec.env)
         have_cfg, meta = loaded[2]["config"], loaded[2]["meta"]
-        diffs = [f"{k}: asked {getattr(cfg, k)!r}, it has {have_cfg.get(k)!r}" for k in requested
-                 if have_cfg.get(k) != getattr(cfg, k)]
+        check = tuple(requested) + (("arch", "history", "epochs") if default_path else ())
+        diffs = [f"{k}: asked {getattr(cfg, k)!r}, it has {have_cfg.get(k)!r}"
+                 for k in dict.fromkeys(check) if have_cfg.get(k) != getattr(cfg, k)]
         if default_path:  # a cache: it must be the imputer these settings would train
             diffs += [f"{k}: asked {v!r}, it has {meta.get(k)!r}" for k, v in want_meta.items()
                       if meta.get(k) != v]
