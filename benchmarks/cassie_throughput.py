@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 
@@ -122,8 +123,9 @@ def main():
               f"{r['policy_steps_per_s']:15,.0f} {r['physics_steps_per_s']:16,.0f} {r['mean_reward']:7.3f} "
               f"{r['dones']:6d}", flush=True)
     if args.out:
-        with open(args.out, "w") as f:
+        with open(args.out + ".tmp", "w") as f:  # renamed into place: never a half-written file
             json.dump(dict(meta=meta, results=rows), f, indent=1)
+        os.replace(args.out + ".tmp", args.out)
 
 
 if __name__ == "__main__":

@@ -31,8 +31,9 @@ def timed(fn, *args):
 def write(path: str | None, data: dict) -> None:
     if path:
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(path, "w") as f:
+        with open(path + ".tmp", "w") as f:  # renamed into place: a cut-off run leaves no half file
             json.dump(data, f, indent=2)
+        os.replace(path + ".tmp", path)
 
 
 def table(rows: list[dict], cols: list[str]) -> str:

@@ -230,8 +230,9 @@ def main(argv=None):
     print(json.dumps({k: rec[k] for k in keys}), flush=True)
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
+        with open(args.out + ".tmp", "w") as f:  # renamed into place: never a half-written file
             json.dump(rec, f, indent=1)
+        os.replace(args.out + ".tmp", args.out)
     return rec
 
 
