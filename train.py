@@ -109,9 +109,9 @@ def _check_resume_flags(argv, args, spec) -> None:
     bad = [f"{f} (run has {stored[f]!r}, given {given[f]!r})" for f in stored
            if _given(argv, f) and given[f] != stored[f]]
     if args.env_set:
-        env_sets = _parse_env_sets(spec.env, args.env_set)
-        plain = lambda v: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v  # noqa: E731
-        if any(plain(spec.env_overrides.get(k)) != plain(v) for k, v in env_sets.items()):
+        asked = dataclasses.replace(spec, env_overrides={**spec.env_overrides,
+                                                         **_parse_env_sets(spec.env, args.env_set)})
+        if asked.to_json()["env_overrides"] != spec.to_json()["env_overrides"]:
             bad.append(f"--env-set (run has {spec.env_overrides or 'no overrides'})")
     if bad:
         raise SystemExit(f"cannot change {'; '.join(bad)} when resuming {args.resume}: they define "

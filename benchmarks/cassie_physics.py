@@ -323,9 +323,9 @@ def main():
         out["mjx_stand"] = mjx_stand()
         print("mjx stand:", json.dumps(out["mjx_stand"]))
     if args.out:
-        with open(args.out + ".tmp", "w") as f:  # renamed into place: never a half-written file
-            json.dump(out, f, indent=1)
-        os.replace(args.out + ".tmp", args.out)
+        from benchmarks.common import write
+
+        write(args.out, out)
 
 
 if __name__ == "__main__":

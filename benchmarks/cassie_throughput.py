@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import time
 
@@ -25,6 +24,7 @@ import jax.numpy as jnp
 import mujoco
 
 import envs
+from benchmarks.common import write
 from envs.base import PhysicsConfig
 from envs.cassie import stage_overrides
 
@@ -123,9 +123,7 @@ def main():
               f"{r['policy_steps_per_s']:15,.0f} {r['physics_steps_per_s']:16,.0f} {r['mean_reward']:7.3f} "
               f"{r['dones']:6d}", flush=True)
     if args.out:
-        with open(args.out + ".tmp", "w") as f:  # renamed into place: never a half-written file
-            json.dump(dict(meta=meta, results=rows), f, indent=1)
-        os.replace(args.out + ".tmp", args.out)
+        write(args.out, dict(meta=meta, results=rows))
 
 
 if __name__ == "__main__":

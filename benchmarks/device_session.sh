@@ -51,6 +51,7 @@ resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run wi
       "warm machine ($RUNS/$1)"; rm -f "$FINAL/$1-run.tgz"
   fi
 }
+move_aside() { [ ! -e "$1" ] || mv "$1" "$1.unfinished-$(date +%s)"; }  # never rm a run dir
 latest_ckpt() { ls -1 "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1; }
 saved_state() { latest_ckpt "$1"; ls -1 "$1/portable" 2>/dev/null | grep -E '^[0-9]+$' | tail -1; }
 # train_step STEP LIMIT ENV ALGO: a train.py run named STEP; flags from $PPO_NAME / $CASSIE_NAME /
@@ -66,14 +67,13 @@ train_step() {
   if [ -n "$(saved_state "$RUNS/$step")" ] || [ -n "$(saved_state "runs/gpu/$step")" ]; then
     if [ -z "$(saved_state "$RUNS/$step")" ]; then
       # (a device copy without a saved state is moved aside, never deleted)
-      mkdir -p $RUNS && { [ ! -e "$RUNS/$step" ] || mv "$RUNS/$step" "$RUNS/$step.unfinished-$(date +%s)"; } &&
-        cp -r "runs/gpu/$step" "$RUNS/$step"
+      mkdir -p $RUNS && move_aside "$RUNS/$step" && cp -r "runs/gpu/$step" "$RUNS/$step"
     fi
     timeout "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${RESUME_FLAGS:-}
   else
     # a dir without any checkpoint (a run cut off before its first save) is moved aside, not
     # reused: train.py refuses to start a fresh run in a directory that holds one
-    [ -e "$RUNS/$step" ] && mv "$RUNS/$step" "$RUNS/$step.unfinished-$(date +%s)"
+    move_aside "$RUNS/$step"
     timeout "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
       --max-minutes $mins --run-dir $RUNS/$step ${!var:-}
   fi

@@ -37,6 +37,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import envs  # noqa: E402
+from benchmarks.common import write  # noqa: E402
 from rme_jax.checkpoint import Checkpointer  # noqa: E402
 from rme_jax.encoder import EncoderConfig  # noqa: E402
 from rme_jax.evaluation import make_evaluator  # noqa: E402
@@ -228,11 +229,7 @@ def main(argv=None):
     keys = ("device", "agent_steps", "updates", "updates_per_s", "agent_steps_per_s", "compile_s",
             "train_s", "wall_s", "peak_bytes_in_use", "final_eval_return")
     print(json.dumps({k: rec[k] for k in keys}), flush=True)
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out + ".tmp", "w") as f:  # renamed into place: never a half-written file
-            json.dump(rec, f, indent=1)
-        os.replace(args.out + ".tmp", args.out)
+    write(args.out, rec)
     return rec
 
 

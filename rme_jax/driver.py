@@ -14,6 +14,7 @@ import functools
 import importlib
 import json
 import os
+import shutil
 import sys
 import time
 from typing import Any
@@ -304,14 +305,11 @@ def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: M
         dest += "+"
     os.makedirs(dest)
     if os.path.exists(metrics_log.jsonl):  # the rows as they were, before the truncation
-        with open(metrics_log.jsonl, "rb") as src, open(os.path.join(dest, "metrics.jsonl"), "wb") as dst:
-            dst.write(src.read())
-    for c, step in later:
+        shutil.copy2(metrics_log.jsonl, os.path.join(dest, "metrics.jsonl"))
+    for c, step in later:  # (Checkpointer.save re-reads its directory: no stale step lists)
         sub = os.path.join(dest, os.path.relpath(c.directory, run_dir))
         os.makedirs(sub, exist_ok=True)
         os.replace(os.path.join(c.directory, str(step)), os.path.join(sub, str(step)))
-    for c in {id(c): c for c, _ in later}.values():
-        c.steps()  # re-reads the directory: the managers forget the moved steps
     return dest
 
 

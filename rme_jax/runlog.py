@@ -39,9 +39,9 @@ class RunLogError(RuntimeError):
 
 
 def _read_rows(path: str) -> tuple[list[dict[str, Any]], str | None]:
-    """The rows of a metrics JSONL. A last line cut off mid-write (a killed process) is moved to
-    ``<path>.torn`` and the file rewritten without it; a damaged line before the end is an
-    error (rows after it would be misread). -> (rows, path of the torn line or None)."""
+    """The rows of a metrics JSONL. A last line cut off mid-write (a killed process) is kept in
+    ``<path>.torn`` (the caller rewrites the log without it); a damaged line before the end is
+    an error (rows after it would be misread). -> (rows, path of the torn line or None)."""
     with open(path) as f:
         lines = [line for line in f.read().split("\n") if line.strip()]
     rows = []
@@ -55,9 +55,6 @@ def _read_rows(path: str) -> tuple[list[dict[str, Any]], str | None]:
             torn = path + ".torn"
             with open(torn, "a") as t:
                 t.write(line + "\n")
-            with open(path + ".tmp", "w") as f:
-                f.writelines(json.dumps(r) + "\n" for r in rows)
-            os.replace(path + ".tmp", path)
             return rows, torn
     return rows, None
 
@@ -94,6 +91,8 @@ class MetricsLog:
         self.torn: str | None = None  # where a cut-off last line was kept, if there was one
         if os.path.exists(self.jsonl):
             self.rows, self.torn = _read_rows(self.jsonl)
+            if self.torn:
+                self._rewrite()
         self._tb = None
         if tensorboard:
             try:

@@ -127,7 +127,7 @@ class SensorLayout:
 
         A select, not a product: a failed sensor may read NaN or inf, and NaN * 0 is NaN."""
         keep = self.expand(mask) > 0.5
-        xp = np if isinstance(obs, np.ndarray) and isinstance(keep, np.ndarray) else _array_module(None)
+        xp = _array_module(obs) if isinstance(keep, np.ndarray) else _array_module(keep)
         return xp.where(keep, obs, xp.zeros((), obs.dtype))
 
     def full_mask(self, dtype=np.float32) -> np.ndarray:
