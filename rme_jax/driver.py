@@ -193,6 +193,9 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             log(f"the saves and metric rows after iteration {iteration} were moved (not "
                 f"deleted) to {aside}")
         metrics_log.truncate_after(iteration)
+        if aside:
+            metrics_log.restart_tensorboard(aside)
+            metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
         log(f"resumed {run_dir} at iteration {iteration} ({iteration * trainer.env_steps_per_iteration:,} env steps)")
     write_json_atomic(os.path.join(run_dir, "config.json"), spec.to_json())
     if not resume:
@@ -294,7 +297,9 @@ def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: M
     """Resuming from a step before the latest (``--resume-step``) starts a branch: the saves and
     metric rows past ``iteration`` belong to the abandoned continuation. They are moved, whole,
     to ``run_dir/set_aside/<time>/`` (nothing is deleted), so the run's checkpoints and rows
-    stay consistent and the new saves of those steps do not collide with the old ones.
+    stay consistent and the new saves of those steps do not collide with the old ones. The
+    TensorBoard files follow (see ``MetricsLog.restart_tensorboard``); the CSV, PNG and summary
+    are copied as they were.
     Returns that directory, or None when nothing lay past ``iteration``."""
     later = [(c, s) for c in checkpointers if c is not None for s in c.steps() if s > iteration]
     rows_later = any(r["iteration"] > iteration for r in metrics_log.rows)
@@ -304,8 +309,12 @@ def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: M
     while os.path.exists(dest):
         dest += "+"
     os.makedirs(dest)
-    if os.path.exists(metrics_log.jsonl):  # the rows as they were, before the truncation
-        shutil.copy2(metrics_log.jsonl, os.path.join(dest, "metrics.jsonl"))
+    # the rows and their views as they were, before the truncation (the views are rewritten)
+    for f in ("metrics.jsonl", "metrics.csv", "curve.png", "summary.json"):
+        if os.path.exists(os.path.join(run_dir, f)):
+            shutil.copy2(os.path.join(run_dir, f), os.path.join(dest, f))
+    if os.path.exists(os.path.join(run_dir, "summary.json")):  # it described the abandoned end
+        os.remove(os.path.join(run_dir, "summary.json"))     # (kept in dest; rewritten per chunk)
     for c, step in later:  # (Checkpointer.save re-reads its directory: no stale step lists)
         sub = os.path.join(dest, os.path.relpath(c.directory, run_dir))
         os.makedirs(sub, exist_ok=True)

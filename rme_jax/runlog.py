@@ -94,6 +94,9 @@ class MetricsLog:
             if self.torn:
                 self._rewrite()
         self._tb = None
+        # the TensorBoard files of earlier sessions of this run (a resume adds its own file)
+        self.earlier_events = sorted(f for f in (os.listdir(run_dir) if os.path.isdir(run_dir) else ())
+                                     if f.startswith("events.out.tfevents"))
         if tensorboard:
             try:
                 from tensorboardX import SummaryWriter
@@ -109,6 +112,24 @@ class MetricsLog:
             self.rows = keep
             self._rewrite()
 
+    def restart_tensorboard(self, dest: str) -> None:
+        """A resume that drops rows (see ``truncate_after``) would leave their TensorBoard points
+        in the earlier event files, where they overlap the new ones. Move those files to ``dest``
+        (nothing is deleted) and write the kept rows again into this session's file."""
+        os.makedirs(dest, exist_ok=True)
+        for f in self.earlier_events:
+            os.replace(os.path.join(self.run_dir, f), os.path.join(dest, f))
+        self.earlier_events = []
+        if self._tb is not None:
+            self._add_scalars(self.rows)
+
+    def _add_scalars(self, rows: list[dict[str, Any]]) -> None:
+        for r in rows:
+            for k, v in r.items():
+                if k not in ("iteration", "env_steps") and _is_number(v):
+                    self._tb.add_scalar(k, v, r["env_steps"])
+        self._tb.flush()
+
     def _rewrite(self) -> None:
         """Write all rows to the JSONL atomically (a crash leaves the old file)."""
         with open(self.jsonl + ".tmp", "w") as f:
@@ -122,11 +143,7 @@ class MetricsLog:
                 f.write(json.dumps(r) + "\n")
         self.rows.extend(rows)
         if self._tb is not None:
-            for r in rows:
-                for k, v in r.items():
-                    if k not in ("iteration", "env_steps") and _is_number(v):
-                        self._tb.add_scalar(k, v, r["env_steps"])
-            self._tb.flush()
+            self._add_scalars(rows)
 
     def update_last(self, fields: dict[str, Any]) -> None:
         """Merge ``fields`` into the last row (e.g. a final evaluation) and rewrite the JSONL."""

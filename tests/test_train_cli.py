@@ -54,6 +54,11 @@ def test_cli_writes_a_complete_run_directory_and_resumes(tmp_path):
     assert sorted(os.listdir(os.path.join(aside, "checkpoints"))) == ["6"]
     assert sorted(os.listdir(os.path.join(aside, "agent"))) == ["6"]
     assert [r["iteration"] for r in Rows(aside)] == [1, 2, 3, 4, 5, 6]
+    # the abandoned end's TensorBoard points and summary go along; the run keeps one point per
+    # step (the kept rows are written again, so its curve does not overlap the old one)
+    assert json.load(open(os.path.join(aside, "summary.json")))["iteration"] == 6
+    assert [s for s, _ in EventSteps(aside)] == [r["env_steps"] for r in rows]
+    assert [s for s, _ in EventSteps(run)] == [r["env_steps"] for r in Rows(run)][:4]
     branch = Rows(run)
     assert [r["iteration"] for r in branch] == [1, 2, 3, 4]
     losses = lambda r: {k: v for k, v in r.items() if k.startswith("loss/")}  # noqa: E731
@@ -63,6 +68,26 @@ def test_cli_writes_a_complete_run_directory_and_resumes(tmp_path):
     assert Checkpointed(run) == [2, 4, 6]
     assert [r["iteration"] for r in Rows(run)] == [1, 2, 3, 4, 5, 6]
     assert np.allclose(list(losses(rows[5]).values()), list(losses(Rows(run)[5]).values()))
+    assert [s for s, _ in EventSteps(run)] == [r["env_steps"] for r in Rows(run)]
+
+
+def EventSteps(run, tag="loss/value"):
+    """(step, value) of one scalar over all TensorBoard event files in ``run`` (TFRecord:
+    length u64, its crc u32, an Event proto, its crc u32), in the order of the files' names."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out = []
+    for f in sorted(f for f in os.listdir(run) if f.startswith("events.out.tfevents")):
+        data = open(os.path.join(run, f), "rb").read()
+        at = 0
+        while at < len(data):
+            (n,) = struct.unpack("<Q", data[at:at + 8])
+            ev = event_pb2.Event.FromString(data[at + 12:at + 12 + n])
+            at += 12 + n + 4
+            out += [(ev.step, v.simple_value) for v in ev.summary.value if v.tag == tag]
+    return sorted(out)
 
 
 def Rows(run):
