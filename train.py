@@ -23,7 +23,9 @@ _STARTED = time.time()  # before the heavy imports: a script run's clock include
 import argparse
 import dataclasses
 import os
+import signal
 import sys
+import threading
 import typing
 
 import envs as envs_lib
@@ -135,19 +137,43 @@ def main(argv=None, started_at: float | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:  # bad names, fields or paths: say what is valid
         raise SystemExit(f"error: {e}")
     print(f"run directory: {run_dir}", file=sys.stderr)
+    stop = threading.Event()
+    restore = _stop_on_sigterm(stop)
     try:
         driver.run(spec, run_dir, resume=bool(args.resume), resume_step=args.resume_step,
                    max_chunks=args.max_chunks, progress=not args.quiet,
                    devices=None if args.devices == 0 else args.devices,
                    max_seconds=None if args.max_minutes is None else 60 * args.max_minutes,
-                   started_at=started_at)
+                   started_at=started_at, stop=stop)
     except KeyboardInterrupt:
         return 130
     except (driver.CheckpointError, driver.TrainingDiverged, driver.RunLogError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    finally:
+        restore()
+    if stop.is_set():
+        return 128 + signal.SIGTERM  # stopped (and saved) on request: resumable, not finished
     print(f"done: {run_dir}", file=sys.stderr)
     return 0
+
+
+def _stop_on_sigterm(stop: threading.Event):
+    """SIGTERM (``timeout``, a job scheduler) asks the run to stop after the chunk in flight and
+    save it, instead of killing it (which loses every chunk since the last checkpoint). A second
+    SIGTERM kills at once. The handler only sets a flag: raising from a signal handler could land
+    inside a checkpoint write. Returns a function that puts the previous handler back."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None  # signal handlers can only be set from the main thread
+
+    def handler(signum, frame):
+        stop.set()
+        print(f"\nSIGTERM: stopping after the chunk in flight (it is saved); a second SIGTERM "
+              f"kills at once", file=sys.stderr)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, previous)
 
 
 def _setup(argv):

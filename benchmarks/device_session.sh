@@ -69,12 +69,12 @@ train_step() {
       # (a device copy without a saved state is moved aside, never deleted)
       mkdir -p $RUNS && move_aside "$RUNS/$step" && cp -r "runs/gpu/$step" "$RUNS/$step"
     fi
-    timeout "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${RESUME_FLAGS:-}
+    timeout -k 60 "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${RESUME_FLAGS:-}
   else
     # a dir without any checkpoint (a run cut off before its first save) is moved aside, not
     # reused: train.py refuses to start a fresh run in a directory that holds one
     move_aside "$RUNS/$step"
-    timeout "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
+    timeout -k 60 "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
       --max-minutes $mins --run-dir $RUNS/$step ${!var:-}
   fi
   local rc=$?

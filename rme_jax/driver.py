@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 import sys
+import threading
 import time
 from typing import Any
 
@@ -132,8 +133,13 @@ class TrainingDiverged(RuntimeError):
 
 def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | None = None,
         max_chunks: int | None = None, max_seconds: float | None = None, progress: bool = True,
-        devices: int | None = 1, log=print, started_at: float | None = None) -> Any:
+        devices: int | None = 1, log=print, started_at: float | None = None,
+        stop: threading.Event | None = None) -> Any:
     """Train (or resume) the run in ``run_dir``; returns the final stacked training state.
+
+    ``stop``: once set (train.py sets it on SIGTERM), the run stops at the end of the chunk in
+    flight, saves and evaluates it as ``max_chunks`` would, and returns (the run is resumable).
+    Nothing is interrupted mid-save: the flag is only read between chunks.
 
     ``max_chunks`` / ``max_seconds`` stop after that many chunks / that much wall-clock time
     (the run stays resumable), as an interruption would. Under ``max_seconds`` a chunk is only
@@ -237,7 +243,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
 
     try:
         while iteration < total and (max_chunks is None or chunks_done < max_chunks) \
-                and fits_another():
+                and fits_another() and not (stop is not None and stop.is_set()):
             t_chunk = time.time()
             n = min(cfg.chunk_iterations, total - iteration)
             if n not in chunk_fns:
@@ -275,6 +281,9 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             publish()
         if chunks_done and ckpt.latest_step() != iteration:  # stopped early: keep the last chunk
             save(iteration, state)
+        if stop is not None and stop.is_set() and iteration < total:
+            log(f"stopped on request at iteration {iteration} (checkpoint {ckpt.latest_step()}); "
+                f"continue with python train.py --resume {run_dir}")
     except KeyboardInterrupt:
         saved = ckpt.latest_step()
         if saved != iteration:

@@ -353,3 +353,38 @@ def test_a_run_with_in_loop_imputation_resumes_exactly_and_evaluates(tmp_path):
     curves = json.load(open(os.path.join(out, "failure_tables.json")))[0]["imputation_curves"]
     assert set(curves) == {"target", "position", "position_copy"}
     assert os.path.getsize(os.path.join(out, "fig8_probe-reach.png")) > 0
+
+
+def test_sigterm_stops_after_the_chunk_in_flight_and_saves_it(tmp_path):
+    """`timeout` and job schedulers send SIGTERM: the run saves its last chunk (no save was due,
+    --checkpoint-every 1000) and exits 143; a second run resumes from it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = str(tmp_path / "run")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    flags = [f for f in TINY_FLAGS]
+    flags[flags.index("--chunk-iterations") + 1] = "1"
+    cmd = [sys.executable, os.path.join(root, "train.py"), "--env", "probe-reach", "--run-dir", run,
+           "--steps", str(160 * 400), "--checkpoint-every", "1000"] + flags
+    proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            if os.path.exists(os.path.join(run, "metrics.jsonl")) and len(Rows(run)) >= 2:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.stdout.read()
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, out
+    assert "stopped on request" in out
+    rows = Rows(run)
+    assert 2 <= len(rows) < 400 and Checkpointed(run) == [rows[-1]["iteration"]]
+    assert train.main(["--resume", run, "--quiet", "--max-chunks", "1"]) == 0
+    assert [r["iteration"] for r in Rows(run)] == list(range(1, len(rows) + 2))
