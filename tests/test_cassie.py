@@ -113,6 +113,22 @@ def test_model_matches_figures():
         i = [k for k in range(m.neq) if m.eq_obj1id[k] == m.body(lc["body1"]).id][0]
         assert m.eq_type[i] == mujoco.mjtEq.mjEQ_CONNECT and m.eq_obj2id[i] == m.body(lc["body2"]).id
         np.testing.assert_allclose(m.eq_data[i, 0:3], lc["anchor_in_body1"])
+
+
+def test_model_structure():
+    """What holds without the reference figures (so a clean clone checks it too): sizes, mass,
+    the four loop closures, the torque limits' symmetry and the two foot contacts."""
+    m = mujoco.MjModel.from_xml_path(os.path.join(envs.base.XML_DIR, "cassie.xml"))
+    assert (m.nq, m.nv, m.nu) == (35, 32, 10)  # free base + 14 joints per leg, 5 motors per leg
+    assert m.body_mass.sum() == pytest.approx(33.312, abs=1e-3)
+    assert m.neq == 4 and (m.eq_type == mujoco.mjtEq.mjEQ_CONNECT).all()
+    names = [m.actuator(i).name for i in range(m.nu)]
+    for i, n in enumerate(names):  # left and right motors alike
+        if n.startswith("left"):
+            j = names.index("right" + n[len("left"):])
+            assert m.actuator_gear[i, 0] == m.actuator_gear[j, 0]
+            np.testing.assert_allclose(m.actuator_ctrlrange[i], m.actuator_ctrlrange[j])
+    assert sum(n.startswith("left") for n in names) == 5
     # contacts: only the two explicit foot-floor pairs
     assert (m.geom_contype == 0).all() and (m.geom_conaffinity == 0).all()
     pairs = {tuple(sorted(m.geom(g).name for g in p)) for p in zip(m.pair_geom1, m.pair_geom2)}
