@@ -39,14 +39,15 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import envs  # noqa: E402
 from benchmarks.common import write  # noqa: E402
 from rme_jax.checkpoint import Checkpointer  # noqa: E402
-from rme_jax.encoder import EncoderConfig  # noqa: E402
+from rme_jax.tdmpc2 import config as td_config  # noqa: E402
 from rme_jax.evaluation import make_evaluator  # noqa: E402
 from rme_jax.masks import single_failure_masks  # noqa: E402
 from rme_jax.tdmpc2 import make_train, preset  # noqa: E402
 
 TINY = dict(latent_dim=16, mlp_dim=32, num_q=2, iterations=2, num_samples=32, num_elites=4,
             num_pi_trajs=4, batch_size=16, unroll=False,
-            encoder=EncoderConfig(kind="rme", d_model=16, num_heads=2, ff_dim=16, hidden=(32,)))
+            encoder=dataclasses.replace(td_config.ENCODER, d_model=16, num_heads=2, ff_dim=16,
+                                        hidden=(32,)))
 
 
 # --- the run ---------------------------------------------------------------------------------
@@ -63,6 +64,8 @@ def parse_args(argv=None):
     p.add_argument("--encoder", default="rme", help="rme, rme-tokens, mlp, mlp-sd, mlp-netdrop")
     p.add_argument("--no-dropout", action="store_true", help="train without modality dropout")
     p.add_argument("--dropout-p", type=float, default=0.5)
+    p.add_argument("--act-dropout", action="store_true",
+                   help="also drop sensors in acting episodes (default: training batches only)")
     p.add_argument("--policy-acting", action="store_true", help="act with the prior, not MPPI")
     p.add_argument("--chunk", type=int, default=50, help="iterations per compiled chunk")
     p.add_argument("--eval-every", type=int, default=10_000, help="agent steps between evals")
@@ -82,14 +85,15 @@ def build_config(args):
     kw = dict(num_envs=args.num_envs, total_env_steps=args.steps, batch_size=args.batch_size,
               buffer_size=args.buffer_size or min(args.steps, 1_000_000),
               updates_per_iteration=args.utd or args.num_envs, dropout=not args.no_dropout,
-              dropout_p=args.dropout_p, mpc=not args.policy_acting, chunk_iterations=args.chunk)
+              act_dropout=args.act_dropout, dropout_p=args.dropout_p, mpc=not args.policy_acting,
+              chunk_iterations=args.chunk)
     if args.tiny:
         kw.update(TINY, num_envs=min(args.num_envs, 2), updates_per_iteration=args.utd or 2,
                   total_env_steps=min(args.steps, 120), buffer_size=args.buffer_size or 120,
                   seed_steps=20, pretrain_updates=4,
                   episode_length=30, chunk_iterations=min(args.chunk, 10),
                   batch_size=min(args.batch_size, 16))
-    kw["encoder"] = dataclasses.replace(kw.get("encoder", EncoderConfig()), kind=args.encoder)
+    kw["encoder"] = dataclasses.replace(kw.get("encoder", td_config.ENCODER), kind=args.encoder)
     return preset(args.env, **kw)
 
 

@@ -51,10 +51,15 @@ class EncoderConfig:
     ff_dim: int = field(256, "transformer feed-forward width")
     netdrop_rate: float = field(0.2, "dropout rate of the mlp-netdrop baseline (training only)")
     out_dim: int | None = field(None, "output width of the MLP baselines (None: d_model)")
+    init_std: float | None = field(None, "weights of every dense, attention and conv layer: "
+                                         "None: Flax's default (LeCun normal); a number: normal "
+                                         "with this std and zero biases (TD-MPC2's 0.02)")
 
     def __post_init__(self):
         if self.kind not in ENCODER_KINDS:
             raise ValueError(f"unknown encoder {self.kind!r}; valid: {', '.join(ENCODER_KINDS)}")
+        if self.init_std is not None and not self.init_std > 0:
+            raise ValueError(f"init_std must be > 0 or None, got {self.init_std}")
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
 
@@ -71,6 +76,11 @@ class ImageSpec:
     shape: tuple[int, int, int]
 
 
+def _kernel(init_std: float | None) -> dict:
+    """Dense/Conv keyword arguments for ``EncoderConfig.init_std`` (empty: Flax's defaults)."""
+    return {} if init_std is None else {"kernel_init": nn.initializers.normal(init_std)}
+
+
 class MLP(nn.Module):
     """Dense -> LayerNorm -> Mish hidden layers, then a linear (or normed) output layer."""
 
@@ -78,15 +88,17 @@ class MLP(nn.Module):
     out: int
     dropout: float = 0.0
     norm_output: bool = False
+    init_std: float | None = None
 
     @nn.compact
     def __call__(self, x, train: bool = False):
+        kw = _kernel(self.init_std)
         for h in self.hidden:
-            x = nn.Dense(h)(x)
+            x = nn.Dense(h, **kw)(x)
             if self.dropout > 0:
                 x = nn.Dropout(self.dropout, deterministic=not train)(x)
             x = mish(nn.LayerNorm()(x))
-        x = nn.Dense(self.out)(x)
+        x = nn.Dense(self.out, **kw)(x)
         return nn.LayerNorm()(x) if self.norm_output else x
 
 
@@ -94,14 +106,16 @@ class ConvStack(nn.Module):
     """TD-MPC2's image encoder (4 conv layers, ReLU), flattened, projected to ``out``."""
 
     out: int
+    init_std: float | None = None
 
     @nn.compact
     def __call__(self, img):
+        kw = _kernel(self.init_std)
         x = img.astype(jnp.float32) / 255.0 - 0.5 if img.dtype == jnp.uint8 else img
         for feat, k, s in ((32, 7, 2), (32, 5, 2), (32, 3, 2), (32, 3, 1)):
-            x = nn.relu(nn.Conv(feat, (k, k), (s, s), padding="VALID")(x))
+            x = nn.relu(nn.Conv(feat, (k, k), (s, s), padding="VALID", **kw)(x))
         x = x.reshape(x.shape[:-3] + (-1,))
-        return nn.LayerNorm()(nn.Dense(self.out)(x))
+        return nn.LayerNorm()(nn.Dense(self.out, **kw)(x))
 
 
 class TransformerBlock(nn.Module):
@@ -110,18 +124,20 @@ class TransformerBlock(nn.Module):
     num_heads: int
     ff_dim: int
     cls_only: bool = False
+    init_std: float | None = None
 
     @nn.compact
     def __call__(self, tokens, valid):
         # tokens [B, N, d]; valid [B, N] bool: which tokens may be attended to.
+        kw = _kernel(self.init_std)
         d = tokens.shape[-1]
         x = nn.LayerNorm()(tokens)
         q = x[:, :1] if self.cls_only else x
         attn_mask = valid[:, None, None, :]  # [B, heads=1, q, kv]
-        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, qkv_features=d)(
+        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, qkv_features=d, **kw)(
             q, x, mask=attn_mask)
         y = (tokens[:, :1] if self.cls_only else tokens) + h
-        f = nn.Dense(d)(nn.gelu(nn.Dense(self.ff_dim)(nn.LayerNorm()(y))))
+        f = nn.Dense(d, **kw)(nn.gelu(nn.Dense(self.ff_dim, **kw)(nn.LayerNorm()(y))))
         return y + f
 
 
@@ -131,6 +147,7 @@ class TokenTransformer(nn.Module):
     num_blocks: int
     num_heads: int
     ff_dim: int
+    init_std: float | None = None
 
     @nn.compact
     def __call__(self, tokens, valid):
@@ -141,7 +158,8 @@ class TokenTransformer(nn.Module):
         valid = jnp.concatenate([jnp.ones_like(valid[:, :1]), valid], axis=1)
         for i in range(self.num_blocks):
             last = i == self.num_blocks - 1
-            x = TransformerBlock(self.num_heads, self.ff_dim, cls_only=last)(x, valid)
+            x = TransformerBlock(self.num_heads, self.ff_dim, cls_only=last,
+                                 init_std=self.init_std)(x, valid)
         return nn.LayerNorm()(x[:, 0])
 
 
@@ -156,20 +174,22 @@ class RME(nn.Module):
         lead = obs.shape[:-1]
         obs, mask = _flatten(obs, lead), _flatten(mask, lead)
         masked = self.layout.zero_failed(obs, mask)
-        d = self.cfg.d_model
+        d, std = self.cfg.d_model, self.cfg.init_std
         if self.cfg.kind == "rme":
-            tokens = [MLP(self.cfg.hidden, d, norm_output=True, name="proprio")(
+            tokens = [MLP(self.cfg.hidden, d, norm_output=True, init_std=std, name="proprio")(
                 jnp.concatenate([masked, mask], -1))]
             valid = [jnp.ones(mask.shape[:1] + (1,), bool)]
         else:  # one token per sensor; always-present sensors share one token
             tokens, valid = [], []
             for k, s in enumerate(self.layout.droppable):
-                tokens.append(MLP(self.cfg.hidden, d, norm_output=True, name=f"sensor_{s.name}")(
+                tokens.append(MLP(self.cfg.hidden, d, norm_output=True, init_std=std,
+                                  name=f"sensor_{s.name}")(
                     masked[:, list(s.indices)]))
                 valid.append(mask[:, k:k + 1] > 0.5)
             fixed = [i for s in self.layout.sensors if not s.droppable for i in s.indices]
             if fixed:
-                tokens.append(MLP(self.cfg.hidden, d, norm_output=True, name="always_present")(
+                tokens.append(MLP(self.cfg.hidden, d, norm_output=True, init_std=std,
+                                  name="always_present")(
                     obs[:, fixed]))
                 valid.append(jnp.ones(mask.shape[:1] + (1,), bool))
         if self.image_specs:
@@ -179,11 +199,11 @@ class RME(nn.Module):
                           if image_mask is None else _flatten(image_mask, lead))
             for j, spec in enumerate(self.image_specs):
                 img = images[spec.name].reshape((-1,) + spec.shape)
-                tokens.append(ConvStack(d, name=f"image_{spec.name}")(img))
+                tokens.append(ConvStack(d, init_std=std, name=f"image_{spec.name}")(img))
                 valid.append(image_mask[:, j:j + 1] > 0.5)
         tokens = jnp.stack(tokens, axis=1)  # [B, N, d]
         type_emb = self.param("type_embedding", nn.initializers.normal(0.02), tokens.shape[1:])
-        out = TokenTransformer(self.cfg.num_blocks, self.cfg.num_heads, self.cfg.ff_dim)(
+        out = TokenTransformer(self.cfg.num_blocks, self.cfg.num_heads, self.cfg.ff_dim, std)(
             tokens + type_emb, jnp.concatenate(valid, axis=1))
         return out.reshape(lead + (d,))
 
@@ -202,7 +222,8 @@ class MaskedMLP(nn.Module):
         if self.cfg.kind == "mlp-sd":
             x = jnp.concatenate([x, mask], -1)
         rate = self.cfg.netdrop_rate if self.cfg.kind == "mlp-netdrop" else 0.0
-        return MLP(self.cfg.hidden, self.cfg.features, dropout=rate, norm_output=True)(x, train)
+        return MLP(self.cfg.hidden, self.cfg.features, dropout=rate, norm_output=True,
+                   init_std=self.cfg.init_std)(x, train)
 
 
 def make_encoder(layout: SensorLayout, cfg: EncoderConfig,

@@ -32,9 +32,18 @@ def test_tdmpc2_config_checks(field, value, message):
         dataclasses.replace(TDConfig(), **{field: value})
 
 
+def test_stored_training_masks_need_acting_masks():
+    with pytest.raises(ValueError, match="all present without act_dropout=True"):
+        TDConfig(mask_source="stored")
+    TDConfig(mask_source="stored", act_dropout=True)
+    TDConfig(mask_source="stored", dropout=False)  # no dropout at all: nothing to store
+
+
 def test_encoder_heads_must_divide_the_model_width():
     with pytest.raises(ValueError, match="d_model 30 is not divisible by num_heads 4"):
         EncoderConfig(d_model=30, num_heads=4)
+    with pytest.raises(ValueError, match="init_std must be > 0 or None, got 0.0"):
+        EncoderConfig(init_std=0.0)
 
 
 def test_layouts_are_validated():

@@ -131,3 +131,23 @@ def test_default_parameter_counts():
     assert counts["rme"] == 2_774_528
     assert counts["mlp-sd"] - counts["mlp"] == 7 * 256  # the mask inputs
     assert counts["rme"] - counts["mlp-sd"] == 2_633_216
+
+
+@pytest.mark.parametrize("kind", ENCODER_KINDS)
+def test_init_std_sets_every_weight_matrix(kind):
+    """init_std (TD-MPC2's 0.02): every dense, attention and conv kernel is drawn with that std,
+    biases at zero; None keeps Flax's LeCun normal (std 1/sqrt(fan_in), far from 0.02 here)."""
+    big = dict(d_model=64, num_heads=4, ff_dim=64, hidden=(64,))
+    _, params, _, _ = _init(kind, init_std=0.02, **big)
+    _, default, _, _ = _init(kind, **big)
+    flat = jax.tree_util.tree_flatten_with_path(params)[0]
+    kernels = [(jax.tree_util.keystr(p), np.asarray(v)) for p, v in flat if "kernel" in jax.tree_util.keystr(p)]
+    assert len(kernels) >= 2
+    for name, k in kernels:
+        assert abs(k.std() - 0.02) < 0.004, (name, k.std())
+    for p, v in flat:
+        if "bias" in jax.tree_util.keystr(p):
+            assert (np.asarray(v) == 0).all()
+    first = [np.asarray(v) for p, v in jax.tree_util.tree_flatten_with_path(default)[0]
+             if "kernel" in jax.tree_util.keystr(p)]
+    assert max(k.std() for k in first) > 0.1  # the default differs, so the check above can fail

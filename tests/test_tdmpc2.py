@@ -75,7 +75,8 @@ TINY = dict(latent_dim=16, mlp_dim=32, num_q=2, iterations=2, num_samples=64, nu
 def probe_config(**kw):
     base = dict(action_repeat=1, episode_length=20, num_envs=4, total_env_steps=1600,
                 seed_steps=200, updates_per_iteration=4, pretrain_updates=200,
-                chunk_iterations=50, buffer_size=1600, dropout=True, dropout_p=0.0, **TINY)
+                chunk_iterations=50, buffer_size=1600, dropout=True, act_dropout=True,
+                dropout_p=0.0, **TINY)
     return Config(**{**base, **kw})
 
 
@@ -287,6 +288,20 @@ def test_probe_is_learned(probe):
     evaluate = jax.jit(make_evaluator(PointMass(), probe.trainer.agent, 32))
     out = evaluate(probe.trainer.agent_params(state), jnp.ones(2), jax.random.PRNGKey(1))
     assert float(out["return"].mean()) > 16.0, float(out["return"].mean())
+
+
+def test_acting_masks_are_complete_unless_act_dropout():
+    """The paper drops sensors when sampling a training batch: by default acting episodes see
+    every sensor and only training masks fail; act_dropout adds per-episode acting masks."""
+    for act in (False, True):
+        t = make_train(probe_config(act_dropout=act), PointMass())
+        acting = np.asarray(t._episode_masks(jax.random.PRNGKey(0), 0.5, 256))
+        training = np.asarray(t._masks(jax.random.PRNGKey(0), 0.5, 256))
+        assert (training == 0).any() and (training.sum(-1) >= 1).all()
+        assert (acting == 0).any() == act
+    t = make_train(probe_config(dropout=False, act_dropout=True), PointMass())
+    assert (np.asarray(t._episode_masks(jax.random.PRNGKey(0), 0.5, 256)) == 1).all()
+    assert Config().act_dropout is False and Config().encoder.init_std == 0.02
 
 
 def test_same_key_same_run_and_masks_travel(probe):

@@ -16,6 +16,10 @@ from rme_jax.encoder import EncoderConfig
 from rme_jax.tdmpc2.math import discount_heuristic
 
 MASK_SOURCES = ("fresh", "stored")
+# The official TD-MPC2 initialises every Linear layer, its encoder's included, with std 0.02
+# (common/init.py); the encoder's layers are followed by LayerNorms, so the weights' scale sets
+# how fast Adam moves them relative to their size.
+ENCODER = EncoderConfig(kind="rme", init_std=0.02)
 EVAL_ACTIONS = ("mean", "elite")
 
 
@@ -45,7 +49,10 @@ class Config:
     unroll: bool = field(True, "unroll the horizon loops: faster on a GPU, slower to compile")
 
     # --- sensors and modality dropout -------------------------------------------------------
-    dropout: bool = field(True, "modality dropout in training batches and acting episodes")
+    dropout: bool = field(True, "modality dropout in training batches")
+    act_dropout: bool = field(False, "also drop sensors in acting episodes (one mask per "
+                                     "episode); the paper drops them when sampling a training "
+                                     "batch only. Needed by mask_source='stored'")
     dropout_p: float = field(0.5, "drop probability of each sensor in the chosen subset")
     mask_source: str = field("fresh", "training masks: 'fresh' per sample (paper) or 'stored' "
                                       "(the acting episode's)")
@@ -55,8 +62,8 @@ class Config:
     batch_size: int = field(256, "sequences per update")
 
     # --- world model (official 5M) ----------------------------------------------------------
-    encoder: EncoderConfig = field(EncoderConfig(kind="rme"), "observation encoder (rme: the "
-                                   "paper's; mlp: the official TD-MPC2 state encoder)")
+    encoder: EncoderConfig = field(ENCODER, "observation encoder (rme: the paper's; mlp: the "
+                                   "official TD-MPC2 state encoder)")
     latent_dim: int = field(512, "latent width")
     mlp_dim: int = field(512, "hidden width of dynamics, reward, Q and policy MLPs")
     simnorm_dim: int = field(8, "SimNorm group size")
@@ -102,6 +109,9 @@ class Config:
     def __post_init__(self):
         if self.mask_source not in MASK_SOURCES:
             raise ValueError(f"mask_source must be one of {MASK_SOURCES}, got {self.mask_source!r}")
+        if self.mask_source == "stored" and self.dropout and not self.act_dropout:
+            raise ValueError("mask_source='stored' trains on the acting episodes' masks, which "
+                             "are all present without act_dropout=True")
         if self.eval_action not in EVAL_ACTIONS:
             raise ValueError(f"eval_action must be one of {EVAL_ACTIONS}, got {self.eval_action!r}")
         if self.latent_dim % self.simnorm_dim:
@@ -193,4 +203,4 @@ SMALL = dict(
     pretrain_updates=200, chunk_iterations=25, eval_envs=4, eval_every=10, batch_size=64,
     latent_dim=64, mlp_dim=64, num_q=2, iterations=3, num_samples=64, num_elites=8,
     num_pi_trajs=4, unroll=False,
-    encoder=EncoderConfig(kind="rme", d_model=32, num_heads=2, ff_dim=32, hidden=(64,)))
+    encoder=dataclasses.replace(ENCODER, d_model=32, num_heads=2, ff_dim=32, hidden=(64,)))

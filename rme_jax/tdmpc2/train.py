@@ -4,7 +4,8 @@ One *iteration* advances every env by one agent step and then runs a number of u
 
 1. start episodes: envs whose episode ended in the previous iteration (time limit, or the env's
    NaN guard), and every env in the first iteration, are reset, draw the mask they keep for the
-   whole episode (a pure function of the key, as a sensor failed for a whole episode) and clear
+   whole episode (a pure function of the key, as a sensor failed for a whole episode; all
+   present unless ``cfg.act_dropout``: the paper drops sensors in training batches) and clear
    their planner warm start. (Resetting here rather than at the end of an iteration keeps
    ``env.reset`` out of ``init``, so the MJX reset compiles once, inside the chunk.)
 2. act: random actions during the first ``cfg.seed_iterations`` iterations, then MPPI (or the
@@ -109,7 +110,12 @@ class Trainer:
 
     # --- acting ------------------------------------------------------------------------------
     def _masks(self, key, p, num):
+        """Training-batch masks (all present without ``cfg.dropout``)."""
         return maybe_sample_masks(key, self.layout, p, num, self.cfg.dropout)
+
+    def _episode_masks(self, key, p, num):
+        """Acting masks, one per episode (all present without ``cfg.act_dropout``)."""
+        return maybe_sample_masks(key, self.layout, p, num, self.cfg.dropout and self.cfg.act_dropout)
 
     def _start_episodes(self, envs: EnvBatch, p, key) -> EnvBatch:
         """Reset the envs flagged ``needs_reset`` and give them their episode's mask."""
@@ -123,7 +129,7 @@ class Trainer:
             return jax.tree.map(pick, fresh, envs.state)
 
         state = jax.lax.cond(flag.any(), reset, lambda _: envs.state, None)
-        mask = jnp.where(flag[:, None], self._masks(k_mask, p, self.cfg.num_envs), envs.mask)
+        mask = jnp.where(flag[:, None], self._episode_masks(k_mask, p, self.cfg.num_envs), envs.mask)
         return envs.replace(state=state, mask=mask)
 
     def _act(self, s: TrainState, envs: EnvBatch, key):
