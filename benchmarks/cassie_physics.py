@@ -38,11 +38,13 @@ import time
 import mujoco
 import numpy as np
 
+from envs import cassie as _env  # the env's own offsets and motor law (pd_torque)
+
 XML = os.path.join(os.path.dirname(__file__), "..", "envs", "xmls", "cassie.xml")
-KP = np.array([100, 100, 88, 96, 50] * 2, float)
-KD = np.array([10, 10, 8, 9.6, 5] * 2, float)
-NO_LOAD_RPM = np.array([2900, 2900, 1300, 1300, 5500] * 2, float)
-STAND_OFFSET = np.array([0.0, 0.0, 0.0, 0.43, -0.05] * 2)  # as envs/cassie.py
+
+NO_LOAD_RPM = _env.NO_LOAD_RPM.astype(float)
+STAND_OFFSET = _env.STAND_OFFSET.astype(float)
+pd_torque = _env.pd_torque
 INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
                "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
 MOTOR_JOINTS = [f"{s}-{j}" for s in ("left", "right")
@@ -110,12 +112,8 @@ class PD:
         self.omega0 = NO_LOAD_RPM * 2 * np.pi / 60
 
     def ctrl(self, d, target):
-        q, qd = d.qpos[self.qadr], d.qvel[self.vadr]
-        tau = (KP * (target - q) - KD * qd) / self.gear
-        w = qd * self.gear
-        hi = self.limit * np.clip(1 - np.maximum(w, 0) / self.omega0, 0, 1)
-        lo = -self.limit * np.clip(1 - np.maximum(-w, 0) / self.omega0, 0, 1)
-        return np.clip(tau, lo, hi)
+        return pd_torque(np, d.qpos[self.qadr], d.qvel[self.vadr], target, self.gear, self.limit,
+                         self.omega0, speed_limit=True)
 
 
 def connect_violation(m, d):
@@ -197,6 +195,30 @@ def march_targets(t, home):
         target[5 * leg + 3] -= 0.5 * lift
         target[5 * leg + 4] -= 0.4 * lift
     return target
+
+
+def single_support(stance_knee_action: float, seconds: float = 3.0, cand=(0.0025, "euler", 4, 8, 0.005)):
+    """One leg carries the robot: on the gantry (pelvis on a vertical slide), the left leg is lifted
+    (hip pitch and knee actions +1 and -1) while the right knee gets ``stance_knee_action``; the
+    targets are the env's (stand + action_scale * action, not clipped to the joint ranges).
+    Returns the pelvis height (last and lowest), the right knee angle and the feet's loads."""
+    m = build(*cand, pelvis="gantry")
+    d = mujoco.MjData(m)
+    set_home(m, d, "gantry")
+    pd = PD(m)
+    scale = np.tile(np.asarray(_env.CassieConfig().action_scale), 2)
+    action = np.zeros(10)
+    action[2], action[3], action[8] = 1.0, -1.0, stance_knee_action
+    target = d.qpos[pd.qadr] + STAND_OFFSET + scale * action
+    pel, zs = m.body("cassie-pelvis").id, []
+    for _ in range(int(round(seconds / cand[0]))):
+        d.ctrl[:] = pd.ctrl(d, target)
+        mujoco.mj_step(m, d)
+        zs.append(float(d.xpos[pel][2]))
+    f = foot_forces(m, d)
+    return dict(pelvis_z_m=zs[-1], pelvis_z_min_m=min(zs), right_knee_rad=float(d.qpos[pd.qadr][8]),
+                left_foot_N=float(f[0]), right_foot_N=float(f[1]),
+                weight_N=float(m.body_mass.sum() * -m.opt.gravity[2]))
 
 
 def fallen(m, d):

@@ -5,13 +5,14 @@ integrator and constraint stiffness chosen in ``docs/cassie.md`` from
 ``benchmarks/cassie_physics.py``). One agent step is one 40 Hz policy step.
 
 Action [10] in [-1, 1]: motor position targets ``stand + action_scale * a`` (left then right leg:
-hip roll, hip yaw, hip pitch, knee, foot), clipped to the joint ranges. ``stand`` is the home pose
+hip roll, hip yaw, hip pitch, knee, foot), not clipped to the joint ranges. ``stand`` is the home pose
 plus ``STAND_OFFSET`` (knee +0.43 rad, the ~41 N*m static knee torque over P; foot -0.05 rad, an
 ankle bias near balance), so a zero action holds the home pose under load; PD at fixed targets
 cannot balance Cassie, so it tips over after ~2.7 s (docs/cassie.md). The targets are tracked by PD at
 every physics step with the published Cassie gains P = 100, 100, 88, 96, 50 and D = 10, 10, 8,
 9.6, 5 (joint side, N*m/rad and N*m*s/rad); the torque is divided by the gear and clipped to the
-motor's torque limit, which falls linearly to zero at the motor's no-load speed.
+motor's torque limit, which holds up to half the motor's no-load speed and falls linearly to zero
+at it (Agility's simulator law).
 
 Observation (37 + number of commands; 39 by default, the paper's Table 2):
   [0:4]   pelvis orientation quaternion (w, x, y, z) in the heading frame (yaw removed)
@@ -285,12 +286,12 @@ def pd_torque(xp, q, qd, target, gear, limit, omega0, speed_limit: bool):
     Works on numpy (``xp=np``) and jax (``xp=jnp``) so the CPU tools share the env's law.
     """
     tau = (KP * (target - q) - KD * qd) / gear
-    hi, lo = limit, -limit
     if speed_limit:
-        w = qd * gear  # motor speed, rad/s
-        hi = limit * xp.clip(1 - xp.maximum(w, 0) / omega0, 0, 1)
-        lo = -limit * xp.clip(1 - xp.maximum(-w, 0) / omega0, 0, 1)
-    return xp.clip(tau, lo, hi)
+        # Agility's simulator law (cassie-mujoco-sim's motor(), their Gazebo plugin alike): the
+        # full limit up to half the no-load speed, then linearly down to zero at it, whichever
+        # way the torque acts
+        limit = limit * xp.clip(2 * (1 - xp.abs(qd * gear) / omega0), 0, 1)
+    return xp.clip(tau, -limit, limit)
 
 
 class Cassie(MjxEnv):
@@ -322,8 +323,6 @@ class Cassie(MjxEnv):
         self.ctrl_limit = m.actuator_ctrlrange[:, 1].astype(np.float32)
         self.omega0 = (NO_LOAD_RPM * 2 * np.pi / 60).astype(np.float32)
         self.action_scale = np.tile(np.asarray(config.action_scale, np.float32), 2)
-        ranges = m.jnt_range[jnt(MOTOR_JOINTS)].astype(np.float32)
-        self.target_lo, self.target_hi = ranges[:, 0], ranges[:, 1]
         self.pelvis = m.body("cassie-pelvis").id
         self.foot_sites = np.array([m.site("left-foot-mid").id, m.site("right-foot-mid").id])
         self.foot_efc_rows = self._foot_efc_rows()
@@ -434,7 +433,10 @@ class Cassie(MjxEnv):
         xfrc = jnp.zeros((self.mj_model.nbody, 6)).at[self.pelvis, :3].set(push_force)
         data = data.replace(xfrc_applied=xfrc)
 
-        target = jnp.clip(self.stand_targets + self.action_scale * action, self.target_lo, self.target_hi)
+        # not clipped to the joint ranges (the joint limits stop the joint): a target clipped there
+        # caps the PD torque near a limit, and the knee's upper limit lies 0.12 rad above its
+        # stand target, which left a stance knee too weak to carry the robot (docs/cassie.md)
+        target = self.stand_targets + self.action_scale * action
         bias = info["encoder_bias"][:10]
         data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: self.pd_step(model, d, target, bias), data)
 

@@ -135,6 +135,34 @@ def test_model_structure():
     assert pairs == {("floor", "left-foot"), ("floor", "right-foot")}
 
 
+def test_one_leg_carries_the_robot():
+    """Single support (80 % of the gait cycle): on the gantry, with the left leg lifted and the right
+    knee at full extension action, the right leg alone holds the pelvis up. Targets clipped to the
+    joint ranges (the knee's upper limit is 0.12 rad above stand) left the knee folding to -1.75
+    rad and the pelvis at 0.75 m."""
+    from benchmarks import cassie_physics
+
+    r = cassie_physics.single_support(1.0)
+    assert r["pelvis_z_m"] > 1.0 and r["pelvis_z_min_m"] > 0.95, r
+    assert r["right_knee_rad"] > -0.9 and r["left_foot_N"] < 1.0, r
+    assert r["right_foot_N"] == pytest.approx(r["weight_N"], rel=0.05), r
+
+
+def test_motor_torque_speed_law():
+    """Agility's law: the full motor limit up to half the no-load speed, then linearly to zero,
+    whichever way the torque acts (braking too)."""
+    gear, limit, omega0 = np.full(10, 16.0), np.full(10, 12.2), np.full(10, 136.0)
+    big = np.full(10, 100.0)  # a target error far beyond the limit, either sign
+    for frac, expect in ((0.0, 1.0), (0.4, 1.0), (0.75, 0.5), (1.0, 0.0), (1.3, 0.0)):
+        qd = np.full(10, frac * 136.0 / 16.0)  # joint speed giving motor speed frac * omega0
+        for sign in (1.0, -1.0):
+            tau = cassie.pd_torque(np, np.zeros(10), qd, sign * big + cassie.KD * qd / cassie.KP,
+                                   gear, limit, omega0, speed_limit=True)
+            np.testing.assert_allclose(np.abs(tau), expect * limit, atol=1e-9)
+    unlimited = cassie.pd_torque(np, np.zeros(10), np.full(10, 8.5), big, gear, limit, omega0, False)
+    np.testing.assert_allclose(unlimited, limit)
+
+
 def test_loops_close_at_the_model_configuration():
     m = mujoco.MjModel.from_xml_path(os.path.join(envs.base.XML_DIR, "cassie.xml"))
     d = mujoco.MjData(m)
