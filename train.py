@@ -46,6 +46,11 @@ def _base_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", default=None, help="run directory (default: runs/<env>-<algo>-...)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue this run")
     p.add_argument("--resume-step", type=int, default=None, help="with --resume: checkpoint step")
+    p.add_argument("--init-from", default=None, metavar="RUN_DIR",
+                   help="a new run whose policy/value parameters and normaliser start as this "
+                        "run's (fine-tuning, e.g. Cassie stage 2 from stage 1; same env, algo "
+                        "and network; optimiser and counters start afresh)")
+    p.add_argument("--init-step", type=int, default=None, help="with --init-from: its checkpoint step")
     p.add_argument("--no-dropout", action="store_true", help="disable modality dropout")
     p.add_argument("--checkpoint-every", type=int, default=1, help="checkpoint every N chunks")
     p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
@@ -118,6 +123,17 @@ def _check_resume_flags(argv, args, spec) -> None:
     if bad:
         raise SystemExit(f"cannot change {'; '.join(bad)} when resuming {args.resume}: they define "
                          f"the run; start a new run instead")
+
+
+def _init_from(args) -> dict | None:
+    """--init-from RUN: checked up front (a run directory of the same env and algorithm)."""
+    if not args.init_from:
+        return None
+    src = driver.load_spec(args.init_from)  # FileNotFoundError: not a run directory
+    if (src.env, src.algo) != (args.env, args.algo):
+        raise SystemExit(f"--init-from {args.init_from} is a {src.env} {src.algo} run; this run is "
+                         f"{args.env} {args.algo}")
+    return {"run": os.path.abspath(args.init_from), "step": args.init_step}
 
 
 def _pick_preset(algo_mod, env: str, preset: str):
@@ -195,6 +211,10 @@ def _setup(argv):
     if args.no_dropout:
         overrides["dropout"] = False
 
+    if args.resume and args.init_from:
+        raise SystemExit("--init-from starts a new run; it cannot be combined with --resume")
+    if args.init_step is not None and not args.init_from:
+        raise SystemExit("--init-step needs --init-from")
     if args.resume:
         spec = driver.load_spec(args.resume)
         changed = {k: v for k, v in overrides.items()
@@ -213,7 +233,8 @@ def _setup(argv):
         spec = driver.RunSpec(env=args.env, algo=args.algo, algo_config=cfg,
                               env_overrides=_parse_env_sets(args.env, args.env_set),
                               seed=args.seed, num_seeds=args.num_seeds,
-                              checkpoint_every=args.checkpoint_every)
+                              checkpoint_every=args.checkpoint_every,
+                              init_from=_init_from(args))
         run_dir = args.run_dir or new_run_dir(args.env, args.algo, cfg.encoder.kind)
         os.makedirs(run_dir, exist_ok=True)
     return spec, run_dir, args

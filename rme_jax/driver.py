@@ -58,10 +58,14 @@ class RunSpec:
     seed: int = 0
     num_seeds: int = 1
     checkpoint_every: int = 1  # chunks
+    # fine-tuning: {"run": abs path, "step": int or None}: a fresh run whose parameters and
+    # normaliser start as that run's (e.g. Cassie's stage 2 from a stage-1 policy)
+    init_from: dict | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {"env": self.env, "algo": self.algo, "seed": self.seed,
                 "num_seeds": self.num_seeds, "checkpoint_every": self.checkpoint_every,
+                "init_from": self.init_from,
                 "env_overrides": {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
                                   for k, v in self.env_overrides.items()},
                 "algo_config": config_lib.to_dict(self.algo_config)}
@@ -73,7 +77,8 @@ class RunSpec:
                    algo_config=config_lib.from_dict(mod.Config, data["algo_config"]),
                    env_overrides=dict(data.get("env_overrides", {})), seed=int(data["seed"]),
                    num_seeds=int(data["num_seeds"]),
-                   checkpoint_every=int(data.get("checkpoint_every", 1)))
+                   checkpoint_every=int(data.get("checkpoint_every", 1)),
+                   init_from=data.get("init_from"))
 
 
 def load_spec(run_dir: str) -> RunSpec:
@@ -157,9 +162,13 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         _refuse_to_overwrite(run_dir)
     cfg = spec.algo_config
     env, trainer = build(spec)
+    transient = tuple(getattr(trainer, "transient_fields", ()))
+    keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
+    initial = None  # --init-from: read (and refused) before anything is written to run_dir
+    if not resume and spec.init_from is not None:
+        initial = _initial_weights(spec, jax.eval_shape(jax.vmap(trainer.init), keys), transient, log)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
     export = Checkpointer(os.path.join(run_dir, AGENT_DIR), max_to_keep=1)
-    transient = tuple(getattr(trainer, "transient_fields", ()))
     portable = Checkpointer(os.path.join(run_dir, PORTABLE_DIR), max_to_keep=1) if transient else None
     agent_params = jax.jit(jax.vmap(trainer.agent_params))
     metrics_log = MetricsLog(run_dir)
@@ -167,7 +176,6 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         log(f"the last line of {metrics_log.jsonl} was cut off (a killed process); it was moved to "
             f"{metrics_log.torn} (the iterations after the latest checkpoint are trained again)")
     meta_base = checkpoint_meta(spec)
-    keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
     mesh = sharding.make_mesh(devices)
     shardings = None
     if mesh is not None:
@@ -203,10 +211,13 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             metrics_log.restart_tensorboard(aside)
             metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
         log(f"resumed {run_dir} at iteration {iteration} ({iteration * trainer.env_steps_per_iteration:,} env steps)")
-    write_json_atomic(os.path.join(run_dir, "config.json"), spec.to_json())
     if not resume:
-        state = jax.block_until_ready(_place(init(keys), shardings))
+        state = init(keys)
+        if initial is not None:
+            state = state.replace(**initial)
+        state = jax.block_until_ready(_place(state, shardings))
         prior, iteration = 0.0, 0
+    write_json_atomic(os.path.join(run_dir, "config.json"), spec.to_json())
     elapsed = lambda: prior + time.time() - start  # noqa: E731
 
     def save(it, st):
@@ -329,6 +340,33 @@ def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: M
         os.makedirs(sub, exist_ok=True)
         os.replace(os.path.join(c.directory, str(step)), os.path.join(sub, str(step)))
     return dest
+
+
+INIT_FIELDS = ("params", "normalizer")  # what --init-from carries over
+
+
+def _initial_weights(spec: RunSpec, like, transient: tuple[str, ...], log) -> dict[str, Any]:
+    """The ``INIT_FIELDS`` of the run ``spec.init_from`` names, at its step (None: the latest),
+    from its portable export (any env batch size) or else its full checkpoints. The network must
+    be the same (the tree signatures are compared); the optimiser, counters, keys and episodes
+    start afresh."""
+    src, step = spec.init_from["run"], spec.init_from.get("step")
+    if not all(hasattr(like, f) for f in INIT_FIELDS):
+        raise CheckpointError(f"--init-from needs a state with {INIT_FIELDS} ({spec.algo} has none)")
+    expect = {"env": spec.env, "algo": spec.algo, "num_seeds": spec.num_seeds}
+    port_dir, full_dir = os.path.join(src, PORTABLE_DIR), os.path.join(src, "checkpoints")
+    port = Checkpointer(port_dir, max_to_keep=1) if transient and os.path.isdir(port_dir) else None
+    full = Checkpointer(full_dir) if os.path.isdir(full_dir) else None
+    if port is not None and port.steps() and (step is None or step in port.steps()):
+        part, meta = port.restore(_portable(like, transient), step, expect=expect)
+    elif full is not None and full.steps():
+        restored, meta = full.restore(like, step, expect=expect)
+        part = {f: getattr(restored, f) for f in INIT_FIELDS}
+    else:
+        raise CheckpointError(f"no checkpoint in {src} to initialise from")
+    log(f"initialised the {' and '.join(INIT_FIELDS)} from {src} (iteration {meta['iteration']}); "
+        f"the optimiser, counters and episodes start afresh")
+    return {f: part[f] for f in INIT_FIELDS}
 
 
 def _portable(state, transient: tuple[str, ...]) -> dict[str, Any]:

@@ -388,3 +388,49 @@ def test_sigterm_stops_after_the_chunk_in_flight_and_saves_it(tmp_path):
     assert 2 <= len(rows) < 400 and Checkpointed(run) == [rows[-1]["iteration"]]
     assert train.main(["--resume", run, "--quiet", "--max-chunks", "1"]) == 0
     assert [r["iteration"] for r in Rows(run)] == list(range(1, len(rows) + 2))
+
+
+def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path, capsys):
+    """Fine-tuning (Cassie's stage 2 from stage 1): a new run whose parameters and normaliser are
+    the source run's, with a fresh optimiser and counters; mismatches are refused up front."""
+    src = str(tmp_path / "stage1")
+    assert train.main(["--env", "probe-reach", "--run-dir", src, "--steps", "320", "--max-chunks", "1"]
+                      + TINY_FLAGS) == 0
+    trained = driver.load_spec(src)
+    like = jax.eval_shape(jax.vmap(driver.build(trained)[1].init), jax.random.split(jax.random.PRNGKey(0), 1))
+    saved, _ = driver.Checkpointer(os.path.join(src, "checkpoints")).restore(like)
+    # a new run (other env batch size, other seed) from it: before any update, its weights are
+    # the source's, its optimiser and iteration fresh
+    spec = dataclasses.replace(trained, seed=3, init_from={"run": src, "step": None},
+                               algo_config=dataclasses.replace(trained.algo_config, num_envs=4))
+    new = str(tmp_path / "stage2")
+    logged = []
+    state = driver.run(spec, new, max_chunks=0, progress=False, log=logged.append)
+    for a, b in zip(jax.tree.leaves((saved.params, saved.normalizer)),
+                    jax.tree.leaves((state.params, state.normalizer))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(state.iteration[0]) == 0 and int(saved.iteration[0]) == 2
+    assert any("initialised the params and normalizer from" in m for m in logged)
+    assert json.load(open(os.path.join(new, "config.json")))["init_from"]["run"] == src
+    fresh = state.opt_state
+    assert any(np.asarray(x).dtype.kind == "i" and (np.asarray(x) == 0).all() for x in jax.tree.leaves(fresh))
+
+    # through the CLI: it trains, and bad sources are refused
+    ok = str(tmp_path / "cli")
+    assert train.main(["--env", "probe-reach", "--run-dir", ok, "--steps", "320", "--max-chunks", "1",
+                       "--init-from", src] + TINY_FLAGS) == 0
+    assert [r["iteration"] for r in Rows(ok)] == [1, 2]
+    with pytest.raises(SystemExit, match="not a run directory"):
+        train.main(["--env", "probe-reach", "--init-from", str(tmp_path)] + TINY_FLAGS)
+    with pytest.raises(SystemExit, match="is a probe-reach ppo run; this run is walker-walk ppo"):
+        train.main(["--env", "walker-walk", "--init-from", src] + TINY_FLAGS)
+    with pytest.raises(SystemExit, match="cannot be combined with --resume"):
+        train.main(["--resume", src, "--init-from", src])
+    with pytest.raises(SystemExit, match="--init-step needs --init-from"):
+        train.main(["--env", "probe-reach", "--init-step", "2"] + TINY_FLAGS)
+    other = str(tmp_path / "wider")
+    capsys.readouterr()
+    assert train.main(["--env", "probe-reach", "--run-dir", other, "--init-from", src, "--steps", "320"]
+                      + TINY_FLAGS + ["--encoder.d-model", "32"]) == 2
+    assert "does not match this network" in capsys.readouterr().err
+    assert os.listdir(other) == []  # refused before anything was written
