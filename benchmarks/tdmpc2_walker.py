@@ -39,9 +39,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import envs  # noqa: E402
 from benchmarks.common import write  # noqa: E402
 from rme_jax.checkpoint import Checkpointer  # noqa: E402
-from rme_jax.tdmpc2 import config as td_config  # noqa: E402
 from rme_jax.evaluation import make_evaluator  # noqa: E402
 from rme_jax.masks import single_failure_masks  # noqa: E402
+from rme_jax.tdmpc2 import config as td_config  # noqa: E402
 from rme_jax.tdmpc2 import make_train, preset  # noqa: E402
 
 TINY = dict(latent_dim=16, mlp_dim=32, num_q=2, iterations=2, num_samples=32, num_elites=4,

@@ -318,8 +318,8 @@ def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: M
     metric rows past ``iteration`` belong to the abandoned continuation. They are moved, whole,
     to ``run_dir/set_aside/<time>/`` (nothing is deleted), so the run's checkpoints and rows
     stay consistent and the new saves of those steps do not collide with the old ones. The
-    TensorBoard files follow (see ``MetricsLog.restart_tensorboard``); the CSV, PNG and summary
-    are copied as they were.
+    TensorBoard files and the summary follow (see ``MetricsLog.restart_tensorboard``); the CSV
+    and PNG are copied as they were.
     Returns that directory, or None when nothing lay past ``iteration``."""
     later = [(c, s) for c in checkpointers if c is not None for s in c.steps() if s > iteration]
     rows_later = any(r["iteration"] > iteration for r in metrics_log.rows)
@@ -329,12 +329,12 @@ def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: M
     while os.path.exists(dest):
         dest += "+"
     os.makedirs(dest)
-    # the rows and their views as they were, before the truncation (the views are rewritten)
+    # the rows and their views as they were, before the truncation (the views are rewritten);
+    # the summary described the abandoned end, so it moves (the next chunk writes a new one)
     for f in ("metrics.jsonl", "metrics.csv", "curve.png", "summary.json"):
         if os.path.exists(os.path.join(run_dir, f)):
-            shutil.copy2(os.path.join(run_dir, f), os.path.join(dest, f))
-    if os.path.exists(os.path.join(run_dir, "summary.json")):  # it described the abandoned end
-        os.remove(os.path.join(run_dir, "summary.json"))     # (kept in dest; rewritten per chunk)
+            move = os.replace if f == "summary.json" else shutil.copy2
+            move(os.path.join(run_dir, f), os.path.join(dest, f))
     for c, step in later:  # (Checkpointer.save re-reads its directory: no stale step lists)
         sub = os.path.join(dest, os.path.relpath(c.directory, run_dir))
         os.makedirs(sub, exist_ok=True)
