@@ -116,7 +116,6 @@ class MetricsLog:
         """A resume that drops rows (see ``truncate_after``) would leave their TensorBoard points
         in the earlier event files, where they overlap the new ones. Move those files to ``dest``
         (nothing is deleted) and write the kept rows again into this session's file."""
-        os.makedirs(dest, exist_ok=True)
         for f in self.earlier_events:
             os.replace(os.path.join(self.run_dir, f), os.path.join(dest, f))
         self.earlier_events = []

@@ -73,7 +73,7 @@ def test_cli_writes_a_complete_run_directory_and_resumes(tmp_path):
 
 def EventSteps(run, tag="loss/value"):
     """(step, value) of one scalar over all TensorBoard event files in ``run`` (TFRecord:
-    length u64, its crc u32, an Event proto, its crc u32), in the order of the files' names."""
+    length u64, its crc u32, an Event proto, its crc u32), sorted by step."""
     import struct
 
     from tensorboardX.proto import event_pb2
@@ -365,7 +365,7 @@ def test_sigterm_stops_after_the_chunk_in_flight_and_saves_it(tmp_path):
 
     run = str(tmp_path / "run")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    flags = [f for f in TINY_FLAGS]
+    flags = list(TINY_FLAGS)
     flags[flags.index("--chunk-iterations") + 1] = "1"
     cmd = [sys.executable, os.path.join(root, "train.py"), "--env", "probe-reach", "--run-dir", run,
            "--steps", str(160 * 400), "--checkpoint-every", "1000"] + flags
