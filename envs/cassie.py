@@ -336,11 +336,21 @@ class Cassie(MjxEnv):
 
     # --- setup helpers -------------------------------------------------------------------------
     def _foot_efc_rows(self) -> np.ndarray:
-        """[2 feet, rows]: constraint rows of each foot's contacts (pairs are listed left, right;
-        each capsule-plane pair makes two pyramidal condim-3 contacts of four rows)."""
+        """[2 feet, rows]: constraint rows of each foot's contacts.
+
+        The foot-floor pairs are the model's only condim-3 pairs, listed left then right; each
+        capsule-plane pair makes two pyramidal contacts of four rows. MJX orders its contacts by
+        condim, then in pair order, at static addresses; the frictionless (condim-1) leg-leg
+        pairs come first.
+        """
+        m = self.mj_model
+        names = [m.pair(i).name for i in range(m.npair)]
+        assert names[:2] == ["left-foot-floor", "right-foot-floor"], names
+        assert all(int(m.pair_dim[i]) == 1 for i in range(2, m.npair)), "leg-leg pairs must be condim 1"
         d = mjx.make_data(self.mjx_model)
-        adr = np.asarray(d._impl.contact.efc_address)  # static under MJX
-        assert adr.shape == (4,) and self.mj_model.npair == 2
+        dim = np.asarray(d._impl.contact.dim)
+        adr = np.asarray(d._impl.contact.efc_address)[dim == 3]  # static under MJX
+        assert adr.shape == (4,), adr
         rows = adr[:, None] + np.arange(4)[None]
         return rows.reshape(2, 8)
 

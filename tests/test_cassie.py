@@ -129,10 +129,15 @@ def test_model_structure():
             assert m.actuator_gear[i, 0] == m.actuator_gear[j, 0]
             np.testing.assert_allclose(m.actuator_ctrlrange[i], m.actuator_ctrlrange[j])
     assert sum(n.startswith("left") for n in names) == 5
-    # contacts: only the two explicit foot-floor pairs
+    # contacts: only explicit pairs, the two foot-floor pairs first (condim 3), then frictionless
+    # leg-leg pairs between the lower legs
     assert (m.geom_contype == 0).all() and (m.geom_conaffinity == 0).all()
-    pairs = {tuple(sorted(m.geom(g).name for g in p)) for p in zip(m.pair_geom1, m.pair_geom2)}
-    assert pairs == {("floor", "left-foot"), ("floor", "right-foot")}
+    pairs = [tuple(sorted(m.geom(g).name for g in p)) for p in zip(m.pair_geom1, m.pair_geom2)]
+    assert pairs[:2] == [("floor", "left-foot"), ("floor", "right-foot")]
+    assert set(pairs[2:]) == {("left-foot", "right-foot"), ("left-foot", "right-tarsus"),
+                              ("left-tarsus", "right-foot"), ("left-tarsus", "right-tarsus"),
+                              ("left-shin", "right-shin")}
+    assert list(m.pair_dim) == [3, 3] + [1] * 5
 
 
 def test_one_leg_carries_the_robot():
@@ -146,6 +151,17 @@ def test_one_leg_carries_the_robot():
     assert r["pelvis_z_m"] > 1.0 and r["pelvis_z_min_m"] > 0.95, r
     assert r["right_knee_rad"] > -0.9 and r["left_foot_N"] < 1.0, r
     assert r["right_foot_N"] == pytest.approx(r["weight_N"], rel=0.05), r
+
+
+def test_legs_do_not_pass_through_each_other():
+    """Hip rolls and yaws driven inward (pelvis fixed high): without the leg-leg pairs the feet,
+    tarsi and shins overlap by their full radii; with them no pair sinks in by more than 1 cm."""
+    from benchmarks import cassie_physics
+
+    free = cassie_physics.legs_cross(leg_contacts=False)
+    assert min(free.values()) < -0.03, free  # the scenario does make the legs cross
+    held = cassie_physics.legs_cross(leg_contacts=True)
+    assert min(held.values()) > -0.01, held
 
 
 def test_motor_torque_speed_law():
@@ -239,12 +255,15 @@ def test_foot_forces_equal_mjx_contact_forces(env, rollout):
     from mujoco.mjx._src import support
 
     d = jax.tree.map(lambda x: x[0], rollout[2].pipeline_state)
-    per_contact = np.array([float(support.contact_force(env.mjx_model, d, i)[0]) for i in range(4)])
     geoms = np.asarray(d._impl.contact.geom)
     feet = [env.mj_model.geom("left-foot").id, env.mj_model.geom("right-foot").id]
-    assert (geoms[:2] == [0, feet[0]]).all() and (geoms[2:] == [0, feet[1]]).all()
-    np.testing.assert_allclose(np.asarray(env.foot_forces(d)), [per_contact[:2].sum(), per_contact[2:].sum()],
-                               rtol=1e-5)
+    per_foot = []
+    for foot in feet:  # the foot's floor contacts, wherever MJX put them
+        idx = [i for i, g in enumerate(geoms) if (g == [0, foot]).all()]
+        assert len(idx) == 2, geoms
+        per_foot.append(sum(float(support.contact_force(env.mjx_model, d, i)[0]) for i in idx))
+    assert min(per_foot) > 50.0, per_foot  # both feet carry load at this point of the rollout
+    np.testing.assert_allclose(np.asarray(env.foot_forces(d)), per_foot, rtol=1e-5)
 
 
 # --- reward on hand-built inputs (no MJX) ------------------------------------------------------

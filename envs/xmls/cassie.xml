@@ -8,8 +8,10 @@
        geoms carry no mass.
      * Knee and tarsus use `ref` = the figures' qpos0, so body frames are the compiled frames and the
        four connect constraints (anchor in body1, the body2 point implied at qpos0) close there.
-     * Collisions: every geom defaults to contype = conaffinity = 0; the only contacts are the two
-       explicit foot-floor <pair>s (two contacts each, capsule-plane). The other geoms are visual.
+     * Collisions: every geom defaults to contype = conaffinity = 0; the only contacts are explicit
+       <pair>s: the two foot-floor pairs (two contacts each, capsule-plane, condim 3), then five
+       frictionless (condim 1) leg-leg pairs - feet, each foot with the other tarsus, the tarsi and
+       the shins - so that crossed legs cannot pass through each other. The other geoms are visual.
      * Motors act on the motor-side torque (ctrl in N*m at the motor, `gear` to the joint), so
        ctrlrange is the motor torque limit and the joint torque limit is gear * ctrlrange.
      * Timestep and integrator: chosen in docs/cassie.md from benchmarks/cassie_physics.py. -->
@@ -77,13 +79,13 @@
                 <joint name="left-shin" type="hinge" range="-0.349066 0.349066" stiffness="1500" springref="0" damping="0.1"/>
                 <geom type="capsule" size="0.04 0.115109" pos="0.055 -0.005 0" quat="0.707107 -0.030715 -0.706439 0"/>
                 <geom type="capsule" size="0.027 0.105628" pos="0.275 -0.0115 0" quat="0.707107 0.076985 -0.702904 0"/>
-                <geom type="capsule" size="0.025 0.240933" pos="0.19488 0.0225 0" quat="0.707107 -0.066035 -0.704017 0"/>
+                <geom name="left-shin" type="capsule" size="0.025 0.240933" pos="0.19488 0.0225 0" quat="0.707107 -0.066035 -0.704017 0"/>
                 <body name="left-tarsus" pos="0.43476 0.02 0" quat="0.87462 0 0 0.48481">
                   <inertial pos="0.11046 -0.03058 -0.00131" quat="-0.020444 0.705009 -0.032995 0.708135" mass="0.782" diaginertia="0.013675 0.013599 0.000388"/>
                   <joint name="left-tarsus" type="hinge" range="0.872665 2.96706" ref="1.012290966" damping="0.1"/>
                   <geom type="capsule" size="0.028 0.110102" pos="0.12 -0.035295 0.00046" quat="0.708582 -0.030154 -0.704984 0"/>
                   <geom type="capsule" size="0.033 0.08533" pos="0.124 -0.055 0.00046" quat="0.70901 0.123967 -0.694217 0"/>
-                  <geom type="capsule" size="0.02 0.111" pos="0.319 -0.04 0" quat="0.707107 0 -0.707107 0"/>
+                  <geom name="left-tarsus" type="capsule" size="0.02 0.111" pos="0.319 -0.04 0" quat="0.707107 0 -0.707107 0"/>
                   <body name="left-heel-spring" pos="-0.01269 -0.03059 0.00092" quat="0.209355 0.010861 -0.037556 0.977058">
                     <inertial pos="0.081 0.0022 0" quat="0.509194 0.509145 0.488888 0.492425" mass="0.126" diaginertia="0.000223 0.000201 2.9e-05"/>
                     <joint name="left-heel-spring" type="hinge" stiffness="1250" springref="0" damping="0"/>
@@ -133,13 +135,13 @@
                 <joint name="right-shin" type="hinge" range="-0.349066 0.349066" stiffness="1500" springref="0" damping="0.1"/>
                 <geom type="capsule" size="0.04 0.115109" pos="0.055 -0.005 0" quat="0.707107 -0.030715 -0.706439 0"/>
                 <geom type="capsule" size="0.027 0.105628" pos="0.275 -0.0115 0" quat="0.707107 0.076985 -0.702904 0"/>
-                <geom type="capsule" size="0.025 0.240933" pos="0.19488 0.0225 0" quat="0.707107 -0.066035 -0.704017 0"/>
+                <geom name="right-shin" type="capsule" size="0.025 0.240933" pos="0.19488 0.0225 0" quat="0.707107 -0.066035 -0.704017 0"/>
                 <body name="right-tarsus" pos="0.43476 0.02 0" quat="0.87462 0 0 0.48481">
                   <inertial pos="0.11046 -0.03058 0.00131" quat="0.032995 0.708135 0.020444 0.705009" mass="0.782" diaginertia="0.013675 0.013599 0.000388"/>
                   <joint name="right-tarsus" type="hinge" range="0.872665 2.96706" ref="1.012290966" damping="0.1"/>
                   <geom type="capsule" size="0.028 0.110102" pos="0.12 -0.035295 0.00046" quat="0.708582 -0.030154 -0.704984 0"/>
                   <geom type="capsule" size="0.033 0.08533" pos="0.124 -0.055 0.00046" quat="0.70901 0.123967 -0.694217 0"/>
-                  <geom type="capsule" size="0.02 0.111" pos="0.319 -0.04 0" quat="0.707107 0 -0.707107 0"/>
+                  <geom name="right-tarsus" type="capsule" size="0.02 0.111" pos="0.319 -0.04 0" quat="0.707107 0 -0.707107 0"/>
                   <body name="right-heel-spring" pos="-0.01269 -0.03059 -0.00092" quat="0.209355 -0.010861 0.037556 0.977058">
                     <inertial pos="0.081 0.0022 0" quat="0.509145 0.509194 0.492425 0.488888" mass="0.126" diaginertia="0.000223 0.000201 2.9e-05"/>
                     <joint name="right-heel-spring" type="hinge" stiffness="1250" springref="0" damping="0"/>
@@ -171,6 +173,11 @@
     <!-- Stiffer than MuJoCo's default contact (20 ms, 0.9..0.95): the stance feet creep ~5x less. -->
     <pair name="left-foot-floor" geom1="left-foot" geom2="floor" solref="0.005 1" solimp="0.95 0.99 0.001"/>
     <pair name="right-foot-floor" geom1="right-foot" geom2="floor" solref="0.005 1" solimp="0.95 0.99 0.001"/>
+    <pair name="feet" geom1="left-foot" geom2="right-foot" condim="1" solref="0.005 1" solimp="0.95 0.99 0.001"/>
+    <pair name="left-foot-right-tarsus" geom1="left-foot" geom2="right-tarsus" condim="1" solref="0.005 1" solimp="0.95 0.99 0.001"/>
+    <pair name="right-foot-left-tarsus" geom1="right-foot" geom2="left-tarsus" condim="1" solref="0.005 1" solimp="0.95 0.99 0.001"/>
+    <pair name="tarsi" geom1="left-tarsus" geom2="right-tarsus" condim="1" solref="0.005 1" solimp="0.95 0.99 0.001"/>
+    <pair name="shins" geom1="left-shin" geom2="right-shin" condim="1" solref="0.005 1" solimp="0.95 0.99 0.001"/>
   </contact>
 
   <!-- Loop closures: two per leg (achilles rod to heel spring, plantar rod to foot). -->
