@@ -144,7 +144,9 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
 
     ``stop``: once set (train.py sets it on SIGTERM), the run stops at the end of the chunk in
     flight, saves and evaluates it as ``max_chunks`` would, and returns (the run is resumable).
-    Nothing is interrupted mid-save: the flag is only read between chunks.
+    Nothing is interrupted mid-save: the flag is only read between chunks. A request that comes
+    during the last chunk is cleared on return (the run finished), so ``stop.is_set()`` after the
+    call says whether the run was cut short.
 
     ``max_chunks`` / ``max_seconds`` stop after that many chunks / that much wall-clock time
     (the run stays resumable), as an interruption would. Under ``max_seconds`` a chunk is only
@@ -292,9 +294,12 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             publish()
         if chunks_done and ckpt.latest_step() != iteration:  # stopped early: keep the last chunk
             save(iteration, state)
-        if stop is not None and stop.is_set() and iteration < total:
-            log(f"stopped on request at iteration {iteration} (checkpoint {ckpt.latest_step()}); "
-                f"continue with python train.py --resume {run_dir}")
+        if stop is not None and stop.is_set():
+            if iteration < total:
+                log(f"stopped on request at iteration {iteration} (checkpoint {ckpt.latest_step()}); "
+                    f"continue with python train.py --resume {run_dir}")
+            else:  # the request came during the last chunk: the run finished, nothing was cut short
+                stop.clear()
     except KeyboardInterrupt:
         saved = ckpt.latest_step()
         if saved != iteration:

@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import shutil
+import threading
 
 import jax
 import numpy as np
@@ -388,6 +389,27 @@ def test_sigterm_stops_after_the_chunk_in_flight_and_saves_it(tmp_path):
     assert 2 <= len(rows) < 400 and Checkpointed(run) == [rows[-1]["iteration"]]
     assert train.main(["--resume", run, "--quiet", "--max-chunks", "1"]) == 0
     assert [r["iteration"] for r in Rows(run)] == list(range(1, len(rows) + 2))
+
+
+def test_a_stop_request_during_the_last_chunk_leaves_a_finished_run(tmp_path, monkeypatch):
+    """SIGTERM's flag set while the last chunk runs: the run ends finished (flag cleared, exit 0
+    from train.py) with its final save; set during an earlier chunk, the run stops there."""
+    cfg = tiny_ppo(num_envs=4, unroll_length=5, iterations=3, chunk_iterations=1)
+    spec = driver.RunSpec(env="probe-reach", algo="ppo", algo_config=cfg)
+    write_summary = driver._write_summary
+    for when, expect_rows, expect_set in ((3, 3, False), (2, 2, True)):
+        stop = threading.Event()
+
+        def summary(run_dir, rows, iteration, *a, when=when, stop=stop):  # runs after each chunk
+            write_summary(run_dir, rows, iteration, *a)
+            if iteration == when:
+                stop.set()
+
+        monkeypatch.setattr(driver, "_write_summary", summary)
+        run = str(tmp_path / f"stop{when}")
+        driver.run(spec, run, progress=False, stop=stop, log=lambda *a, **k: None)
+        assert stop.is_set() == expect_set
+        assert len(Rows(run)) == expect_rows and Checkpointed(run)[-1] == expect_rows
 
 
 def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path, capsys):
