@@ -316,6 +316,18 @@ def test_reward_terms_on_a_hand_built_walking_state():
         assert one[k] == pytest.approx(np.exp(-1.0), rel=1e-5), k
 
 
+def test_reward_ranks_walking_above_marching_above_standing():
+    """On idealised inputs under training commands: walking on command earns clearly more than
+    marching in place, which earns more than standing (so the periodic terms and the tracking
+    terms both pull towards the gait; a return alone cannot tell marching from walking)."""
+    from benchmarks.cassie_reward_ideal import ideal_returns
+
+    r = ideal_returns(samples=4000)
+    assert r["walk"]["reward"] - r["march"]["reward"] > 0.1, r
+    assert r["march"]["reward"] - r["stand"]["reward"] > 0.05, r
+    assert r["walk"]["vx"] > 0.99 and r["stand"]["vx"] < 0.5, r
+
+
 def test_reward_terms_stay_in_unit_interval():
     key = jax.random.PRNGKey(3)
     ks = jax.random.split(key, 8)
