@@ -27,6 +27,7 @@ Kinds (``EncoderConfig.kind``):
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Mapping, Sequence
 
 import flax.linen as nn
@@ -81,6 +82,17 @@ def _kernel(init_std: float | None) -> dict:
     return {} if init_std is None else {"kernel_init": nn.initializers.normal(init_std)}
 
 
+def sample_dropout(x, rate: float, keys, layer: int):
+    """Inverted dropout of ``x`` [..., F] with one key per sample (``keys`` [..., 2])."""
+    lead = x.shape[:-1]
+    flat = jnp.reshape(keys, (-1, keys.shape[-1]))
+    if flat.shape[0] != math.prod(lead):
+        raise ValueError(f"dropout keys {keys.shape} do not match the batch {lead}")
+    keep = jax.vmap(lambda k: jax.random.bernoulli(jax.random.fold_in(k, layer), 1.0 - rate,
+                                                   x.shape[-1:]))(flat).reshape(x.shape)
+    return jnp.where(keep, x / (1.0 - rate), 0.0)
+
+
 class MLP(nn.Module):
     """Dense -> LayerNorm -> Mish hidden layers, then a linear (or normed) output layer."""
 
@@ -91,11 +103,17 @@ class MLP(nn.Module):
     init_std: float | None = None
 
     @nn.compact
-    def __call__(self, x, train: bool = False):
+    def __call__(self, x, train: bool = False, dropout_key=None):
+        """``dropout_key`` (optional, [..., 2] uint32, one key per sample): each sample's dropout
+        masks are then a pure function of its own key (layer i: ``fold_in(key, i)``), so a
+        policy acting with dropout can be re-evaluated later on the very same masks (PPO's
+        ratio). Without it, training-mode dropout draws from the module's 'dropout' rng."""
         kw = _kernel(self.init_std)
-        for h in self.hidden:
+        for i, h in enumerate(self.hidden):
             x = nn.Dense(h, **kw)(x)
-            if self.dropout > 0:
+            if self.dropout > 0 and train and dropout_key is not None:
+                x = sample_dropout(x, self.dropout, dropout_key, i)
+            elif self.dropout > 0:
                 x = nn.Dropout(self.dropout, deterministic=not train)(x)
             x = mish(nn.LayerNorm()(x))
         x = nn.Dense(self.out, **kw)(x)
@@ -215,7 +233,8 @@ class MaskedMLP(nn.Module):
     cfg: EncoderConfig
 
     @nn.compact
-    def __call__(self, obs, mask, images=None, image_mask=None, train: bool = False):
+    def __call__(self, obs, mask, images=None, image_mask=None, train: bool = False,
+                 dropout_key=None):
         if images:
             raise ValueError(f"encoder {self.cfg.kind!r} takes no images; use 'rme'")
         x = self.layout.zero_failed(obs, mask)
@@ -223,7 +242,7 @@ class MaskedMLP(nn.Module):
             x = jnp.concatenate([x, mask], -1)
         rate = self.cfg.netdrop_rate if self.cfg.kind == "mlp-netdrop" else 0.0
         return MLP(self.cfg.hidden, self.cfg.features, dropout=rate, norm_output=True,
-                   init_std=self.cfg.init_std)(x, train)
+                   init_std=self.cfg.init_std)(x, train, dropout_key)
 
 
 def make_encoder(layout: SensorLayout, cfg: EncoderConfig,

@@ -58,8 +58,11 @@ class Actor(nn.Module):
     min_scale: float = 1e-3
 
     @nn.compact
-    def __call__(self, obs, mask, first=None, carry=None, train: bool = False):
-        z = make_encoder(self.layout, self.encoder)(obs, mask, train=train)
+    def __call__(self, obs, mask, first=None, carry=None, train: bool = False, dropout_key=None):
+        """``dropout_key`` [..., 2]: per-sample keys of the network-dropout masks (the
+        ``mlp-netdrop`` encoder; see ``encoder.MLP``)."""
+        extra = {} if dropout_key is None else {"dropout_key": dropout_key}
+        z = make_encoder(self.layout, self.encoder)(obs, mask, train=train, **extra)
         if self.lstm_size:
             carry, z = ScanLSTM(self.lstm_size, self.lstm_layers, name="lstm")(carry, (z, first))
         for h in self.hidden:

@@ -4,10 +4,15 @@ The data path of one iteration, top to bottom in this file:
 
 1. ``_unroll``: ``rollouts_per_iteration`` unrolls of ``unroll_length`` steps of all envs.
    Every env carries the modality mask it drew (from a key) when its episode began; the mask
-   travels with each transition. Finished episodes restart from fresh reset states drawn once
-   per unroll (new initial state, new mask), so episodes never repeat a start.
+   travels with each transition. Finished episodes restart from reset states drawn once per
+   unroll (new initial state, mask, command and dynamics draw). An env that finishes two
+   episodes within one unroll restarts both from the same draw: never on the walker (1,000-step
+   episodes, unrolls of 20-30 steps), possible on Cassie early in training (falls inside a
+   32-step unroll); a fresh reset per step would cost one more MJX forward pass per step.
 2. ``compute_gae`` on the scaled rewards, bootstrapping from the value of the true next
-   observation (also at time-limit truncations).
+   observation (also at time-limit truncations). GAE and SGD normalise observations with the
+   statistics the rollouts acted with; the statistics take in the iteration's observations
+   after the update, so the first minibatch sees exactly the behaviour policy (ratio 1).
 3. ``update_epochs`` passes of minibatch SGD on ``ppo_loss`` over whole sequences (so an LSTM
    policy re-runs each sequence from the carry stored at its start).
 
@@ -149,6 +154,7 @@ class Transition:
     nan: jax.Array  # the step blew up in the simulator
     policy_obs: Any = None  # in-loop imputation: what the policy was given (imputed where failed)
     window: Any = None  # in-loop imputation: the imputer's input window [.., H, O]
+    dropout_key: Any = None  # network dropout (mlp-netdrop): the key of the acting masks [.., 2]
 
 
 # --- pure math ---------------------------------------------------------------------------------
@@ -213,6 +219,10 @@ class PPOTrainer:
         self.actor = Actor(self.layout, cfg.encoder, cfg.policy_hidden, env.action_size,
                            lstm_size=cfg.lstm_size)
         self.critic = Critic(cfg.value_hidden)
+        # network dropout (the mlp-netdrop baseline) is part of the training policy: rollouts act
+        # with it, each sample on masks from its own stored key, and the update re-draws the same
+        # masks; evaluation acts without it (the mean network)
+        self.netdrop = cfg.encoder.kind == "mlp-netdrop" and cfg.encoder.netdrop_rate > 0
         self.agent = PPOAgent(self.actor, cfg.normalize_observations)
         self.imputer = None
         if cfg.impute:
@@ -310,8 +320,13 @@ class PPOTrainer:
         obs = rs.env_state.obs
         pol_obs, pol_mask, history = self._policy_input(imputer, normalizer, rs)
         obs_n = self._normalize(normalizer, pol_obs)
-        loc, scale, carry = self.actor.apply(params["actor"], obs_n[:, None], pol_mask[:, None],
-                                             rs.first[:, None], rs.carry)
+        drop_key = None
+        if self.netdrop:  # act with network dropout, on masks the update re-draws from drop_key
+            key, k_drop = jax.random.split(key)
+            drop_key = jax.random.split(k_drop, obs.shape[0])
+        loc, scale, carry = self.actor.apply(
+            params["actor"], obs_n[:, None], pol_mask[:, None], rs.first[:, None], rs.carry,
+            train=self.netdrop, dropout_key=None if drop_key is None else drop_key[:, None])
         loc, scale = loc[:, 0], scale[:, 0]
         u = loc + scale * jax.random.normal(key, loc.shape)
         nxt = self._step(rs.env_state, jnp.tanh(u))
@@ -321,7 +336,7 @@ class PPOTrainer:
                         log_prob=gaussian_log_prob(u, loc, scale), reward=nxt.reward,
                         terminated=done * (1.0 - truncation), done=done, nan=nxt.info["nan"],
                         policy_obs=None if self.imputer is None else pol_obs,
-                        window=None if self.imputer is None else history)
+                        window=None if self.imputer is None else history, dropout_key=drop_key)
         ep_ret = rs.episode_return + nxt.reward
         ep_len = rs.episode_length + 1
         finished = {"return": jnp.sum(ep_ret * done), "length": jnp.sum(ep_len * done),
@@ -365,8 +380,10 @@ class PPOTrainer:
             pol_n, pol_mask = obs_n, tr.mask
         else:
             pol_n, pol_mask = self._normalize(normalizer, tr.policy_obs), jnp.ones_like(tr.mask)
+        # network dropout on the acting masks (tr.dropout_key), so the ratio starts at 1
         loc, scale, _ = self.actor.apply(params["actor"], pol_n, pol_mask, tr.first, carry0,
-                                         train=True, rngs={"dropout": k_drop})
+                                         train=self.netdrop, dropout_key=tr.dropout_key,
+                                         rngs={"dropout": k_drop})
         log_prob = gaussian_log_prob(tr.u, loc, scale)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         pg_loss, ratio = ppo_policy_loss(log_prob, tr.log_prob, adv, cfg.clip_eps)
@@ -400,9 +417,10 @@ class PPOTrainer:
         # tr leaves [R, T, B, ...] -> sequences [R * B, T, ...]; carry0 [R, B, ...] -> [R * B, ...]
         tr = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1,) + x.shape[1:2] + x.shape[3:]), tr)
         carry0 = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), carry0)
+        # GAE and the SGD epochs normalise with the statistics the rollouts acted with, so the
+        # update sees the behaviour policy's inputs (ratio 1 before the first step); the
+        # statistics take in this iteration's observations afterwards
         normalizer = ts.normalizer
-        if cfg.normalize_observations:
-            normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
         adv, targets = self._advantages(ts.params, normalizer, tr)
 
         if self.imputer is not None:
@@ -453,6 +471,8 @@ class PPOTrainer:
         })
         if self.imputer is not None:
             metrics["imputer/loss"] = imp_loss
+        if cfg.normalize_observations:
+            normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
         ts = TrainState(params=params, opt_state=opt_state, normalizer=normalizer, rollout=rs,
                         key=key, iteration=ts.iteration + 1, imputer=imputer, imputer_opt=imputer_opt)
         return ts, metrics

@@ -135,6 +135,42 @@ def test_simulator_nans_never_reach_the_loss():
     assert np.isfinite(np.asarray(state.rollout.env_state.obs)).all()
 
 
+@pytest.mark.parametrize("kind,lstm", [("rme", 0), ("rme", 8), ("mlp-netdrop", 0), ("mlp-netdrop", 8)])
+def test_the_update_starts_from_the_behaviour_policy(kind, lstm):
+    """With a zero learning rate the parameters never move, so every minibatch's ratio must be 1:
+    the update normalises with the statistics the rollouts acted with (not the ones updated with
+    this iteration's data) and, for network dropout, re-draws the acting dropout masks. Before,
+    approx_kl was 4e-8..3e-4 (rme) and 4e-5..2e-3 (mlp-netdrop at rate 0.5)."""
+    cfg = ppo.Config(total_env_steps=8 * 10 * 2 * 3, num_envs=8, unroll_length=10, rollouts_per_iteration=2,
+                     num_minibatches=2, update_epochs=1, chunk_iterations=3, reward_scaling=1.0,
+                     discount=0.9, learning_rate=0.0, entropy_cost=1e-3, eval_envs=0, lstm_size=lstm,
+                     encoder=EncoderConfig(kind=kind, d_model=16, num_heads=2, ff_dim=16, hidden=(16,),
+                                           netdrop_rate=0.5),
+                     policy_hidden=(16,), value_hidden=(16,))
+    trainer = ppo.make_train(cfg, envs.make("probe-reach"))
+    state = trainer.init(jax.random.PRNGKey(0))
+    state, m = jax.jit(lambda s: trainer.run_chunk(s, 3))(state)
+    assert np.abs(np.asarray(m["loss/approx_kl"])).max() < 1e-7, m["loss/approx_kl"]
+    assert (np.asarray(m["loss/clip_frac"]) == 0).all()
+    assert np.abs(np.asarray(state.normalizer.mean)).max() > 0  # the statistics were still updated
+
+
+def test_sample_dropout_is_a_pure_function_of_each_samples_key():
+    from rme_jax.encoder import sample_dropout
+
+    x = jnp.ones((6, 5, 400))
+    keys = jax.random.split(jax.random.PRNGKey(3), 30).reshape(6, 5, 2)
+    a = sample_dropout(x, 0.25, keys, 0)
+    np.testing.assert_array_equal(a, sample_dropout(x, 0.25, keys, 0))
+    # a sample's mask depends on its key alone, not on the batch it sits in
+    np.testing.assert_array_equal(a[2, 3], sample_dropout(x[2, 3][None], 0.25, keys[2, 3][None], 0)[0])
+    assert not np.array_equal(a, sample_dropout(x, 0.25, keys, 1))  # another layer, other masks
+    kept = np.asarray(a) > 0
+    assert abs(kept.mean() - 0.75) < 0.02 and np.allclose(np.asarray(a)[kept], 1 / 0.75)
+    with pytest.raises(ValueError, match="do not match"):
+        sample_dropout(x, 0.25, keys[:3], 0)
+
+
 def test_masks_are_kept_for_the_episode_and_redrawn_on_reset():
     env = envs.make("probe-reach", episode_length=5)
     cfg = dataclasses.replace(PROBE_CFG, num_envs=16, unroll_length=12, rollouts_per_iteration=1,
