@@ -5,7 +5,8 @@ Every encoder has the same call: ``encoder.apply(params, obs, mask, images=..., 
 * ``obs``   [..., obs_size] flat proprioception (already normalised, if the trainer normalises),
 * ``mask``  [..., K] per droppable sensor, 1 = present, 0 = failed (see :mod:`rme_jax.sensors`),
 * ``images`` optional dict name -> [..., H, W, C] and ``image_mask`` [..., n_images],
-* ``train`` enables network dropout (the ``mlp-netdrop`` baseline; needs a 'dropout' rng),
+* ``train`` enables network dropout (the ``mlp-netdrop`` baseline; needs a 'dropout' rng, or
+  its ``dropout_key`` argument: one key per sample, as PPO's rollouts and update pass it),
 
 and returns features [..., out_dim]. Every encoder zeroes failed entries itself, so a failed
 sensor's raw values can never reach the features, whatever the caller passes.
