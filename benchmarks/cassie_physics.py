@@ -67,9 +67,12 @@ CANDIDATES = [
 ]
 
 
-def build(dt, integrator, iterations, ls_iterations, solref_tc, pelvis="free"):
-    """Compile the env's MJCF with these settings; pelvis: 'free', 'fixed' or 'gantry' (z slide)."""
+def build(dt, integrator, iterations, ls_iterations, solref_tc, pelvis="free", drop_pairs=()):
+    """Compile the env's MJCF with these settings; pelvis: 'free', 'fixed' or 'gantry' (z slide);
+    ``drop_pairs``: names of contact pairs to delete."""
     spec = mujoco.MjSpec.from_file(XML)
+    for p in [p for p in spec.pairs if p.name in drop_pairs]:
+        spec.delete(p)
     spec.option.timestep = dt
     spec.option.integrator = INTEGRATORS[integrator]
     spec.option.iterations = iterations
@@ -221,35 +224,26 @@ def single_support(stance_knee_action: float, seconds: float = 3.0, cand=(0.0025
                 weight_N=float(m.body_mass.sum() * -m.opt.gravity[2]))
 
 
-LEG_PAIRS = ("feet", "left-foot-right-tarsus", "right-foot-left-tarsus", "tarsi", "shins")
+LEG_PAIRS = {"feet": ("left-foot", "right-foot"), "left-foot-right-tarsus": ("left-foot", "right-tarsus"),
+             "right-foot-left-tarsus": ("right-foot", "left-tarsus"), "tarsi": ("left-tarsus", "right-tarsus"),
+             "shins": ("left-shin", "right-shin")}  # the MJCF's leg-leg pairs: name -> geoms
 
 
 def legs_cross(leg_contacts: bool = True, seconds: float = 1.0, cand=(0.0025, "euler", 4, 8, 0.005)):
     """The legs driven into each other: pelvis fixed 0.5 m above home, both hip rolls and yaws at
     action -1 (inward), env targets. Returns the deepest penetration (m, negative) of each leg-leg
     geom pair over the run, with the model's leg-leg contact pairs or with them deleted."""
-    spec = mujoco.MjSpec.from_file(XML)
-    spec.option.timestep, spec.option.integrator = cand[0], INTEGRATORS[cand[1]]
-    spec.option.iterations, spec.option.ls_iterations = cand[2], cand[3]
-    spec.delete(spec.body("cassie-pelvis").first_joint())
-    spec.delete(spec.key("home"))
-    if not leg_contacts:
-        for p in [p for p in spec.pairs if p.name in LEG_PAIRS]:
-            spec.delete(p)
-    m = spec.compile()
+    m = build(*cand, pelvis="fixed", drop_pairs=() if leg_contacts else tuple(LEG_PAIRS))
     d = mujoco.MjData(m)
-    d.qpos[:] = HOME[7:]
-    m.body_pos[m.body("cassie-pelvis").id] = HOME[0:3] + np.array([0.0, 0.0, 0.5])
+    set_home(m, d, "fixed")
+    m.body_pos[m.body("cassie-pelvis").id][2] += 0.5
     mujoco.mj_forward(m, d)
     pd = PD(m)
     scale = np.tile(np.asarray(_env.CassieConfig().action_scale), 2)
     action = np.zeros(10)
     action[[0, 1]], action[[5, 6]] = -1.0, 1.0  # left roll/yaw -, right +: towards each other
     target = d.qpos[pd.qadr] + STAND_OFFSET + scale * action
-    geoms = {"feet": ("left-foot", "right-foot"), "left-foot-right-tarsus": ("left-foot", "right-tarsus"),
-             "right-foot-left-tarsus": ("right-foot", "left-tarsus"), "tarsi": ("left-tarsus", "right-tarsus"),
-             "shins": ("left-shin", "right-shin")}
-    ids = {k: (m.geom(a).id, m.geom(b).id) for k, (a, b) in geoms.items()}
+    ids = {k: (m.geom(a).id, m.geom(b).id) for k, (a, b) in LEG_PAIRS.items()}
     worst = dict.fromkeys(ids, np.inf)
     for _ in range(int(round(seconds / cand[0]))):
         d.ctrl[:] = pd.ctrl(d, target)

@@ -44,7 +44,7 @@ def ideal_returns(samples: int = 20000, seed: int = 0, env_cfg: cassie.CassieCon
     weight = float(m.body_mass.sum() * -m.opt.gravity[2])
     stance = 1.0 - swing
     on_clock = weight * stance / jnp.clip(stance.sum(-1, keepdims=True), 1e-6)
-    still, zeros2 = jnp.zeros((n, 2)), jnp.zeros((n, 2))
+    still = jnp.zeros((n, 2))  # no foot speed / no body velocity
 
     def inputs(force, speed, vel, yaw_rate):
         return cassie.RewardInputs(
@@ -53,8 +53,8 @@ def ideal_returns(samples: int = 20000, seed: int = 0, env_cfg: cassie.CassieCon
             torque_ratio=jnp.zeros((n, 10)))
 
     cases = {
-        "stand": inputs(jnp.full((n, 2), weight / 2), still, zeros2, jnp.zeros(n)),
-        "march": inputs(on_clock, 1.0 * swing, zeros2, jnp.zeros(n)),
+        "stand": inputs(jnp.full((n, 2), weight / 2), still, still, jnp.zeros(n)),
+        "march": inputs(on_clock, 1.0 * swing, still, jnp.zeros(n)),
         "walk": inputs(on_clock, 1.0 * swing, command[:, :2], command[:, 2]),
     }
     out = {}
