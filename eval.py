@@ -149,7 +149,7 @@ def _main(args, gl_note) -> int:
               + (f", {s['retention']:.1%} of no failure" if "retention" in s else ""))
     if result.get("commandability"):
         print(fe.commandability_table(result["commandability"]))
-    elif result.get("commandability_note"):
+    if result.get("commandability_note") not in (None, "ok"):
         print(f"commandability: {result['commandability_note']}")
     t = result["timing"]
     print(f"compile {t['compile_s']:.1f} s, run {t['run_s']:.2f} s; wrote {', '.join(paths.values())}")

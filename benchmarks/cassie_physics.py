@@ -130,10 +130,14 @@ def connect_violation(m, d):
 
 
 def foot_forces(m, d):
+    """Normal force of each foot on the floor (N); leg-leg contacts of a foot are left out."""
     out, f6 = np.zeros(2), np.zeros(6)
     feet = (m.geom("left-foot").id, m.geom("right-foot").id)
+    floor = m.geom("floor").id
     for i in range(d.ncon):
         c = d.contact[i]
+        if floor not in (c.geom1, c.geom2):
+            continue
         for k, g in enumerate(feet):
             if g in (c.geom1, c.geom2):
                 mujoco.mj_contactForce(m, d, i, f6)

@@ -1,7 +1,7 @@
 """Commandability of a Cassie policy in simulation (the paper's Table 1), for eval.py.
 
-Two tests, each from the settled home pose, facing +x, nominal dynamics, no pushes, the command
-held fixed for the whole test:
+Two tests, each from the home keyframe at rest (the same start as training episodes), facing +x,
+nominal dynamics, no pushes, the command held fixed for the whole test:
 
 * ``forward``: command 0.25 m/s forward; time until the pelvis has travelled 2.43 m (8 ft) along
   its initial heading. Ideal 9.72 s.
@@ -11,6 +11,10 @@ held fixed for the whole test:
   centre never drifts more than 0.25 + 0.10 = 0.35 m from where it started. Ideal 24 s.
 
 A fall (the env's termination test, or a non-finite state) before completion is a failure.
+
+A test needs its command in the observation: an env built without ``yaw_rate`` in
+``config.commands`` never sees (nor trains on) a turn command, so ``make_commandability`` refuses
+the turn test for it (``unobserved_command``) instead of scoring a policy that cannot know.
 
 ``make_commandability(env, act_fn, test)`` returns a pure, jittable ``run(params, mask, key)``
 that ``jax.vmap`` maps over masks and keys (e.g. every single-sensor failure at once). ``act_fn``
@@ -26,6 +30,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from envs.cassie import COMMANDS  # (vx, vy, yaw_rate), the order of TESTS' commands
+
 FORWARD_SPEED = 0.25  # m/s
 FORWARD_DISTANCE = 2.43  # m
 TURN_RATE = math.radians(15.0)  # rad/s
@@ -36,6 +42,17 @@ TESTS = {
     "forward": ((FORWARD_SPEED, 0.0, 0.0), FORWARD_DISTANCE, FORWARD_DISTANCE / FORWARD_SPEED),
     "turn": ((0.0, 0.0, TURN_RATE), 2 * math.pi, 2 * math.pi / TURN_RATE),
 }
+
+
+def unobserved_command(env, test: str) -> str | None:
+    """Why ``test`` cannot be run on ``env`` (a command it needs is not observed), else None."""
+    command, _, _ = TESTS[test]
+    observed = tuple(getattr(env.config, "commands", COMMANDS))
+    missing = [n for n, v in zip(COMMANDS, command) if v != 0 and n not in observed]
+    if missing:
+        return (f"the {test!r} test commands {', '.join(missing)}, which this env does not observe "
+                f"(config.commands = {observed})")
+    return None
 
 
 def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | None = None,
@@ -56,6 +73,9 @@ def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | N
     """
     if test not in TESTS:
         raise ValueError(f"unknown commandability test {test!r}; valid: {', '.join(TESTS)}")
+    why = unobserved_command(env, test)
+    if why is not None:
+        raise ValueError(why)
     command, goal, ideal = TESTS[test]
     max_seconds = 2 * ideal if max_seconds is None else max_seconds
     n_steps = int(math.ceil(max_seconds / env.dt))

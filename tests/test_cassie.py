@@ -382,6 +382,21 @@ def test_stage_overrides_and_push_schedule():
 
 
 # --- commandability (one compile) --------------------------------------------------------------
+def test_the_turn_test_needs_an_observed_yaw_rate_command(env):
+    from envs.cassie_eval import make_commandability, unobserved_command
+
+    def policy(params, obs, mask, carry, reset, key):
+        return jnp.zeros((1, 10)), carry
+
+    assert unobserved_command(env, "turn") is None and unobserved_command(env, "forward") is None
+    vx_only = envs.make("cassie", commands=("vx",))
+    assert vx_only.observation_size == 38
+    assert unobserved_command(vx_only, "forward") is None
+    with pytest.raises(ValueError, match="yaw_rate, which this env does not observe"):
+        make_commandability(vx_only, policy, "turn")
+    make_commandability(vx_only, policy, "forward")  # builds (nothing is compiled here)
+
+
 def test_commandability_runs_vmapped_over_masks(env):
     from envs.cassie_eval import make_commandability
 

@@ -292,6 +292,14 @@ def test_commandability_adapter_vmaps_the_cassie_tests(loaded, monkeypatch):
     table = fe.commandability_table(res)
     assert "forward (s)" in table and "| target |" in table
     assert fe.commandability(run, failures, fe.EvalSettings())[0] is None  # not cassie
+    # a test whose command the env does not observe is skipped, and the note says why
+    fake.TESTS = {"forward": None, "turn": None}
+    fake.unobserved_command = lambda env, test: "needs yaw_rate" if test == "turn" else None
+    res, note = fe.commandability(cassie_like, failures, fe.EvalSettings(seeds=2))
+    assert set(res) == {"forward"} and note == "turn test skipped: needs yaw_rate"
+    fake.TESTS = {"turn": None}
+    assert fe.commandability(cassie_like, failures, fe.EvalSettings()) == (
+        None, "turn test skipped: needs yaw_rate")
 
 
 def test_failure_tables_script_on_a_tiny_run(probe_run, tmp_path):
