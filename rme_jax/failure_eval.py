@@ -265,7 +265,7 @@ def commandability(run: LoadedRun, failures, settings: EvalSettings, agent=None,
     if make is None:
         return None, "commandability skipped: envs.cassie_eval has no make_commandability"
     why = getattr(cassie_eval, "unobserved_command", lambda env, test: None)
-    skipped = {t: why(run.env, t) for t in tests if why(run.env, t)}
+    skipped = {t: w for t in tests if (w := why(run.env, t))}
     tests = tuple(t for t in tests if t not in skipped)
     note = "ok" if not skipped else "; ".join(f"{t} test skipped: {w}" for t, w in skipped.items())
     if not tests:
@@ -453,9 +453,7 @@ def markdown_report(result: dict[str, Any]) -> str:
                      + (f"; mean / no failure = {s['retention']:.1%}" if "retention" in s else ""))
     if result.get("commandability"):
         lines += ["", "## Commandability (Table 1)", "", commandability_table(result["commandability"])]
-        if result.get("commandability_note") not in (None, "ok"):
-            lines += ["", f"Commandability: {result['commandability_note']}"]
-    elif result.get("commandability_note"):
+    if result.get("commandability_note") not in (None, "ok"):  # why tests were skipped
         lines += ["", f"Commandability: {result['commandability_note']}"]
     return "\n".join(lines) + "\n"
 
