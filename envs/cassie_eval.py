@@ -47,12 +47,18 @@ TESTS = {
 def unobserved_command(env, test: str) -> str | None:
     """Why ``test`` cannot be run on ``env`` (a command it needs is not observed), else None."""
     command, _, _ = TESTS[test]
-    observed = tuple(getattr(env.config, "commands", COMMANDS))
+    observed = tuple(getattr(getattr(env, "config", None), "commands", COMMANDS))
     missing = [n for n, v in zip(COMMANDS, command) if v != 0 and n not in observed]
     if missing:
         return (f"the {test!r} test commands {', '.join(missing)}, which this env does not observe "
                 f"(config.commands = {observed})")
     return None
+
+
+def _yaw(quat):
+    """Heading (rad) of a (w, x, y, z) quaternion."""
+    w, x, y, z = quat
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y ** 2 + z ** 2))
 
 
 def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | None = None,
@@ -88,8 +94,8 @@ def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | N
         k_reset, k_act = jax.random.split(key)
         state = env.eval_reset(k_reset, jnp.asarray(command, jnp.float32))
         data0 = state.pipeline_state
-        xy0, c0 = data0.qpos[0:2], centre(data0)
-        heading0 = jnp.array([1.0, 0.0])  # eval_reset faces +x
+        xy0, c0, yaw0 = data0.qpos[0:2], centre(data0), _yaw(data0.qpos[3:7])
+        heading0 = jnp.stack([jnp.cos(yaw0), jnp.sin(yaw0)])  # eval_reset faces +x (yaw0 = 0)
         carry0 = init_carry(params) if init_carry is not None else None
 
         def body(c, t):
@@ -98,8 +104,7 @@ def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | N
                                     jax.random.fold_in(k_act, t))
             st = env.step(st, action[0])
             data = st.pipeline_state
-            yaw = jnp.arctan2(2 * (data.qpos[3] * data.qpos[6] + data.qpos[4] * data.qpos[5]),
-                              1 - 2 * (data.qpos[5] ** 2 + data.qpos[6] ** 2))
+            yaw = _yaw(data.qpos[3:7])
             turned = turned + jnp.mod(yaw - yaw_prev + jnp.pi, 2 * jnp.pi) - jnp.pi
             progress = jnp.dot(data.qpos[0:2] - xy0, heading0) if test == "forward" else turned
             finished = jnp.isfinite(done_t)
@@ -110,7 +115,7 @@ def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | N
             done_t = jnp.where(reached, (t + 1) * env.dt, done_t)
             return (st, pcarry, yaw, turned, done_t, fell, drift), progress
 
-        init = (state, carry0, jnp.zeros(()), jnp.zeros(()), jnp.full((), jnp.inf), jnp.zeros((), bool),
+        init = (state, carry0, yaw0, jnp.zeros(()), jnp.full((), jnp.inf), jnp.zeros((), bool),
                 jnp.zeros(()))
         (_, _, _, _, done_t, fell, drift), progress = jax.lax.scan(body, init, jnp.arange(n_steps))
         completed = jnp.isfinite(done_t)

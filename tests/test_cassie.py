@@ -397,6 +397,59 @@ def test_the_turn_test_needs_an_observed_yaw_rate_command(env):
     make_commandability(vx_only, policy, "forward")  # builds (nothing is compiled here)
 
 
+def test_commandability_times_a_scripted_robot_from_any_start_heading():
+    """A kinematic stand-in that moves exactly as commanded: the tests time it from its own start
+    yaw (progress along its initial heading; turning counted from its initial yaw)."""
+    from brax.envs.base import State
+    from flax import struct
+
+    from envs.cassie_eval import make_commandability
+
+    @struct.dataclass
+    class Pose:
+        qpos: jax.Array
+        site_xpos: jax.Array
+        t: jax.Array
+
+    class Scripted:
+        dt, foot_sites = 0.025, np.array([0, 1])
+
+        def __init__(self, speed, yaw_rate, yaw0):
+            self.speed, self.yaw_rate, self.yaw0 = speed, yaw_rate, yaw0
+
+        def pose(self, t):
+            yaw = self.yaw0 + self.yaw_rate * t
+            xy = self.speed * t * jnp.array([np.cos(self.yaw0), np.sin(self.yaw0)])
+            qpos = jnp.concatenate([xy, jnp.array([1.0, jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])])
+            feet = jnp.stack([jnp.append(xy, 0.0) + jnp.array([0.0, d, 0.0]) for d in (0.1, -0.1)])
+            return Pose(qpos, feet, t)
+
+        def eval_reset(self, key, command):
+            return State(self.pose(jnp.zeros(())), jnp.zeros(39), jnp.zeros(()), jnp.zeros(()), {},
+                         {"nan": jnp.zeros(())})
+
+        def step(self, state, action):
+            return state.replace(pipeline_state=self.pose(state.pipeline_state.t + self.dt))
+
+        def fallen(self, pose):
+            return jnp.zeros(())
+
+    def still(params, obs, mask, carry, reset, key):
+        return jnp.zeros((1, 10)), carry
+
+    def trial(robot, test):
+        out = jax.jit(make_commandability(robot, still, test))(None, jnp.ones(4), jax.random.PRNGKey(0))
+        return {k: float(v) for k, v in out.items()}
+
+    for yaw0 in (0.0, 1.0, 3.0):  # 3.0 rad: the yaw wraps past pi early in the turn
+        fwd = trial(Scripted(0.25, 0.0, yaw0), "forward")
+        assert fwd["success"] and abs(fwd["time_s"] - 9.725) < 1e-3, (yaw0, fwd)
+        turn = trial(Scripted(0.0, np.radians(15.0), yaw0), "turn")
+        assert turn["success"] and abs(turn["time_s"] - 24.025) < 1e-3, (yaw0, turn)
+    backwards = trial(Scripted(-0.25, 0.0, 1.0), "forward")
+    assert not backwards["success"] and backwards["progress"] < -2.4
+
+
 def test_commandability_runs_vmapped_over_masks(env):
     from envs.cassie_eval import make_commandability
 
