@@ -30,7 +30,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from envs.cassie import COMMANDS  # (vx, vy, yaw_rate), the order of TESTS' commands
+from envs.cassie import COMMANDS, yaw_of  # COMMANDS: (vx, vy, yaw_rate), the order of TESTS' commands
 
 FORWARD_SPEED = 0.25  # m/s
 FORWARD_DISTANCE = 2.43  # m
@@ -53,12 +53,6 @@ def unobserved_command(env, test: str) -> str | None:
         return (f"the {test!r} test commands {', '.join(missing)}, which this env does not observe "
                 f"(config.commands = {observed})")
     return None
-
-
-def _yaw(quat):
-    """Heading (rad) of a (w, x, y, z) quaternion."""
-    w, x, y, z = quat
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y ** 2 + z ** 2))
 
 
 def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | None = None,
@@ -94,7 +88,7 @@ def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | N
         k_reset, k_act = jax.random.split(key)
         state = env.eval_reset(k_reset, jnp.asarray(command, jnp.float32))
         data0 = state.pipeline_state
-        xy0, c0, yaw0 = data0.qpos[0:2], centre(data0), _yaw(data0.qpos[3:7])
+        xy0, c0, yaw0 = data0.qpos[0:2], centre(data0), yaw_of(data0.qpos[3:7])
         heading0 = jnp.stack([jnp.cos(yaw0), jnp.sin(yaw0)])  # eval_reset faces +x (yaw0 = 0)
         carry0 = init_carry(params) if init_carry is not None else None
 
@@ -104,7 +98,7 @@ def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | N
                                     jax.random.fold_in(k_act, t))
             st = env.step(st, action[0])
             data = st.pipeline_state
-            yaw = _yaw(data.qpos[3:7])
+            yaw = yaw_of(data.qpos[3:7])
             turned = turned + jnp.mod(yaw - yaw_prev + jnp.pi, 2 * jnp.pi) - jnp.pi
             progress = jnp.dot(data.qpos[0:2] - xy0, heading0) if test == "forward" else turned
             finished = jnp.isfinite(done_t)
