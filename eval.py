@@ -42,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
                                 allow_abbrev=False)
     p.add_argument("--run", default=None, metavar="RUN_DIR", help="run directory (default: latest in runs/)")
     p.add_argument("--checkpoint-step", type=int, default=None, help="checkpoint step (default: latest)")
+    p.add_argument("--best", action="store_true",
+                   help="the policy of the run's best no-failure evaluation during training (RUN/best) "
+                        "instead of the latest; file tag gets '-best'")
     p.add_argument("--env", default=None, help="expected environment; an error if the run's differs")
     p.add_argument("--fail", default="none;each",
                    help="failures: none | SENSOR | A,B (combined) | all | each, several joined by ';'")
@@ -96,10 +99,11 @@ def _main(args, gl_note) -> int:
         noise_std=args.noise_std, fail_at_step=fe.parse_fail_step(args.fail_at_step),
         episode_length=args.episode_length, deterministic=not args.stochastic,
         policy_seed=None if args.policy_seed == "all" else int(args.policy_seed))
-    run = fe.load_run(args.run, args.checkpoint_step, args.env)
+    run = fe.load_run(args.run, args.checkpoint_step, args.env, best=args.best)
     settings.check_for(run.env)
     failures = fe.parse_failures(run.env.layout, args.fail)
-    print(f"run {run.run_dir} ({run.spec.env}, {run.label}), checkpoint step {run.step}", file=sys.stderr)
+    print(f"run {run.run_dir} ({run.spec.env}, {run.label}), {'best' if args.best else 'checkpoint'} "
+          f"step {run.step}", file=sys.stderr)
 
     agent, wrap, impute_info, imputer = None, None, None, None
     if args.impute == "learned":
@@ -118,6 +122,7 @@ def _main(args, gl_note) -> int:
 
     result = fe.evaluate_failures(run, failures, settings, agent, wrap)
     result.update(run=run.run_dir, env=run.spec.env, checkpoint_step=run.step,
+                  checkpoint="best" if args.best else "latest",
                   settings=settings.to_json(), impute=impute_info,
                   title=f"{run.spec.env} {run.label} ({settings.mode}"
                         + (", learned imputation" if impute_info else "") + ")")
@@ -137,7 +142,8 @@ def _main(args, gl_note) -> int:
         result["notes"] = notes
         for n in notes:
             print(f"note: {n}", file=sys.stderr)
-    tag = args.tag or fe.report_tag(args.fail, settings, imputer.cfg.name if imputer else None)
+    tag = args.tag or (fe.report_tag(args.fail, settings, imputer.cfg.name if imputer else None)
+                       + ("-best" if args.best else ""))
     paths = fe.write_report(result, args.out_dir or run.run_dir, tag)
     if "previous" in paths:
         print(f"an earlier eval with tag {tag!r} was moved to {paths.pop('previous')}", file=sys.stderr)

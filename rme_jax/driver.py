@@ -37,6 +37,9 @@ AGENT_DIR = "agent"  # per run: the latest agent export (rme_jax.failure_eval lo
 # per run, for trainers with transient state (PPO's env states): the latest training state
 # without it, small enough to copy to another machine and resume from there
 PORTABLE_DIR = "portable"
+# per run: the agent export of the best evaluation so far (eval.py --best); a run whose policy
+# later degrades keeps its best one
+BEST_DIR = "best"
 # Fields that may change when a run is resumed (they do not change the network or the data).
 RESUMABLE_CHANGES = ("total_env_steps", "eval_every", "eval_envs", "checkpoint_every")
 
@@ -172,6 +175,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
     export = Checkpointer(os.path.join(run_dir, AGENT_DIR), max_to_keep=1)
     portable = Checkpointer(os.path.join(run_dir, PORTABLE_DIR), max_to_keep=1) if transient else None
+    best = Checkpointer(os.path.join(run_dir, BEST_DIR), max_to_keep=1)
     agent_params = jax.jit(jax.vmap(trainer.agent_params))
     metrics_log = MetricsLog(run_dir)
     if metrics_log.torn:
@@ -204,7 +208,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         state = _place(state, shardings)
         prior = float(meta.get("elapsed_s", 0.0))
         iteration = int(meta["iteration"])
-        aside = _set_aside_later(run_dir, iteration, (ckpt, export, portable), metrics_log)
+        aside = _set_aside_later(run_dir, iteration, (ckpt, export, portable, best), metrics_log)
         if aside:
             log(f"the saves and metric rows after iteration {iteration} were moved (not "
                 f"deleted) to {aside}")
@@ -232,10 +236,18 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
 
     evaluator = (_Evaluator(env, trainer, spec, state, background=shardings is None)
                  if cfg.eval_envs else None)
+    # the best evaluation so far (of this run's kept rows: a branch set aside takes its own along)
+    best_return = max((r["eval/return"] for r in metrics_log.rows if "eval/return" in r),
+                      default=-np.inf)
 
     def evaluate(st, it) -> dict[str, Any]:
+        nonlocal best_return
         t_eval = time.time()
         out = evaluator(st, it)
+        if out["eval/return"] > best_return:  # NaN never wins
+            best_return = out["eval/return"]
+            best.save(it, agent_params(st), dict(meta_base, iteration=it, elapsed_s=elapsed(),
+                                                 kind="agent", eval_return=best_return))
         out["eval/seconds"] = time.time() - t_eval
         return out
 

@@ -65,8 +65,12 @@ class LoadedRun:
         return f"{self.spec.algo}-{enc}{drop}{impute}"
 
 
-def load_run(run_dir: str | None = None, step: int | None = None, env: str | None = None) -> LoadedRun:
+def load_run(run_dir: str | None = None, step: int | None = None, env: str | None = None,
+             best: bool = False) -> LoadedRun:
     """Restore the agent params of a run (default: the latest run in runs/).
+
+    ``best``: the export of the run's best no-failure evaluation (``run_dir/best``) instead of
+    the latest one (``step`` must then be None or that export's step).
 
     Raises CheckpointError if ``env`` is given and differs from the run's, or the checkpoint was
     made by another env, algorithm or network than the run's config.json describes.
@@ -83,7 +87,17 @@ def load_run(run_dir: str | None = None, step: int | None = None, env: str | Non
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
     export_dir = os.path.join(run_dir, driver.AGENT_DIR)
     use_export = False
-    if os.path.isdir(export_dir):
+    if best:
+        best_dir = os.path.join(run_dir, driver.BEST_DIR)
+        steps = Checkpointer(best_dir, max_to_keep=1).steps() if os.path.isdir(best_dir) else []
+        if not steps:
+            raise CheckpointError(f"run {run_dir} has no best export ({best_dir}): it was never "
+                                  f"evaluated, or predates best exports; evaluate its latest "
+                                  f"checkpoint instead")
+        if step is not None and step not in steps:
+            raise CheckpointError(f"the best export of {run_dir} is step {steps[-1]}, not {step}")
+        ckpt, use_export, export_dir = Checkpointer(best_dir, max_to_keep=1), True, None
+    if export_dir is not None and os.path.isdir(export_dir):
         export = Checkpointer(export_dir, max_to_keep=1)
         if export.steps() and (step is None and (not ckpt.steps() or export.latest_step()
                                                  >= ckpt.latest_step()) or step in export.steps()):

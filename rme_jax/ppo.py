@@ -58,6 +58,10 @@ class Config:
     entropy_cost: float = field(1e-2, "entropy bonus weight")
     value_cost: float = field(0.5, "value loss weight")
     max_grad_norm: float = field(1.0, "global gradient-norm clip")
+    kl_guard: float = field(0.0, "trust-region guard: once a minibatch's approx KL between the "
+                                 "current and the behaviour policy exceeds this, the SGD step that "
+                                 "took it there is undone and the iteration's remaining steps are "
+                                 "skipped (the last step is checked on the first minibatch); 0: off")
     reward_scaling: float = field(10.0, "rewards are multiplied by this before GAE")
     normalize_observations: bool = field(True, "running mean/std normalisation of observations")
     encoder: EncoderConfig = field(
@@ -105,8 +109,11 @@ def preset(env_name: str, small: bool = False) -> Config:
         # Playground's losses and rates, with 4x the envs and 1/8 of the gradient steps per env
         # step: walker-walk reached eval return 933.7 at 31.5M env steps, 166.8 s after process
         # start, on one H200 (benchmarks/RESULTS.md, 2026-12-16).
+        # kl_guard: an H100 run of these settings reached 928.8 at 23.6M env steps, then one
+        # iteration's update left the trust region (mean approx KL 5.2, then 18) and the policy
+        # collapsed to return 22 (benchmarks/RESULTS.md, 2026-12-17); typical KLs were 0.01-0.05.
         cfg = Config(num_envs=8192, unroll_length=20, rollouts_per_iteration=2, num_minibatches=16,
-                     update_epochs=4, chunk_iterations=8, eval_every=3)
+                     update_epochs=4, chunk_iterations=8, eval_every=3, kl_guard=0.1)
     else:
         cfg = Config()
     if small:
@@ -428,13 +435,26 @@ class PPOTrainer:
         num_seq = tr.reward.shape[0]
         grad_fn = jax.grad(self._loss, has_aux=True)
 
+        guard = cfg.kl_guard > 0
+        keep = lambda c, a, b: jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)  # noqa: E731
+
         def sgd_step(carry, mb_and_key):
-            params, opt_state = carry
+            params, opt_state, prev, stopped, kept = carry
             mb, k = mb_and_key
             grads, metrics = grad_fn(params, normalizer, mb, k)
-            updates, opt_state = self.optimizer.update(grads, opt_state, params)
             metrics["grad_norm"] = optax.global_norm(grads)
-            return (optax.apply_updates(params, updates), opt_state), metrics
+            if guard:
+                # these params (the last step's result) already left the trust region on this
+                # minibatch: go back to the step's start and take no further step this iteration
+                over = ~stopped & (metrics["loss/approx_kl"] > cfg.kl_guard)
+                params, opt_state = keep(over, prev[0], params), keep(over, prev[1], opt_state)
+                stopped, kept = stopped | over, jnp.where(over, jnp.maximum(kept - 1, 0), kept)
+            updates, new_opt = self.optimizer.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+            if guard:
+                new_params, new_opt = keep(stopped, params, new_params), keep(stopped, opt_state, new_opt)
+                kept = kept + (~stopped)
+            return (new_params, new_opt, (params, opt_state), stopped, kept), metrics
 
         def epoch(carry, k):
             k_perm, k_drop = jax.random.split(k)
@@ -443,8 +463,19 @@ class PPOTrainer:
                                     (tr, carry0, adv, targets))
             return jax.lax.scan(sgd_step, carry, (shuffled, jax.random.split(k_drop, cfg.num_minibatches)))
 
-        (params, opt_state), losses = jax.lax.scan(
-            epoch, (ts.params, ts.opt_state), jax.random.split(k_update, cfg.update_epochs))
+        sgd0 = (ts.params, ts.opt_state, (ts.params, ts.opt_state), jnp.array(False), jnp.array(0))
+        (params, opt_state, prev, stopped, kept), losses = jax.lax.scan(
+            epoch, sgd0, jax.random.split(k_update, cfg.update_epochs))
+        guard_metrics = {}
+        if guard:
+            # the iteration's last step, checked on a minibatch-sized share of the sequences
+            share = jax.tree.map(lambda x: x[:num_seq // cfg.num_minibatches], (tr, carry0, adv, targets))
+            kl_end = self._loss(params, normalizer, share, jax.random.fold_in(k_update, 1))[1]["loss/approx_kl"]
+            over = ~stopped & (kl_end > cfg.kl_guard)
+            params, opt_state = keep(over, prev[0], params), keep(over, prev[1], opt_state)
+            guard_metrics = {"train/sgd_steps": (kept - over).astype(jnp.float32),
+                             "train/kl_guard_stop": (stopped | over).astype(jnp.float32),
+                             "train/kl_end": kl_end}  # before that last check
 
         imputer, imputer_opt = ts.imputer, ts.imputer_opt
         if self.imputer is not None:
@@ -458,6 +489,7 @@ class PPOTrainer:
         ok = jnp.isfinite(losses["grad_norm"])
         metrics = {k: jnp.sum(jnp.where(ok, v, 0.0)) / jnp.where(ok.any(), ok.sum(), jnp.nan)
                    for k, v in losses.items()}
+        metrics.update(guard_metrics)
         metrics["train/skipped_updates"] = (opt_state.total_notfinite
                                             - ts.opt_state.total_notfinite).astype(jnp.float32)
         metrics.update({k: v.mean() for k, v in step_metrics.items()})

@@ -237,3 +237,34 @@ def test_learned_imputation_in_the_training_loop():
     # evaluation acts through the same imputation (ImputingAgent with the trained imputer)
     out = make_evaluator(env, trainer.agent, 8)(params, mask[0], jax.random.PRNGKey(2))
     assert np.isfinite(np.asarray(out["return"])).all()
+
+
+def _guard_run(kl_guard, iterations=2, lr=3e-2):
+    cfg = dataclasses.replace(PROBE_CFG, total_env_steps=64 * 20 * 4 * iterations,
+                              chunk_iterations=iterations, learning_rate=lr, kl_guard=kl_guard)
+    trainer = ppo.make_train(cfg, envs.make("probe-reach"))
+    state0 = trainer.init(jax.random.PRNGKey(0))
+    state, m = jax.jit(lambda s: trainer.run_chunk(s, iterations))(state0)
+    return state0, state, jax.device_get(m)
+
+
+def test_the_kl_guard_undoes_the_step_that_leaves_the_trust_region():
+    leaves = lambda t: [np.asarray(x) for x in jax.tree.leaves(t)]  # noqa: E731
+    # a guard below any real KL: every step is undone, so neither params nor Adam moments move
+    s0, s, m = _guard_run(1e-12, iterations=1)
+    for a, b in zip(leaves((s0.params, s0.opt_state)), leaves((s.params, s.opt_state))):
+        np.testing.assert_array_equal(a, b)
+    assert m["train/sgd_steps"].tolist() == [0.0] and m["train/kl_guard_stop"].tolist() == [1.0]
+    # a guard no step reaches changes nothing against no guard at all
+    _, off, m_off = _guard_run(0.0)
+    _, high, m_high = _guard_run(1e9)
+    for a, b in zip(leaves(off.params), leaves(high.params)):
+        np.testing.assert_array_equal(a, b)
+    assert (m_high["train/sgd_steps"] == PROBE_CFG.num_minibatches * PROBE_CFG.update_epochs).all()
+    assert "train/sgd_steps" not in m_off
+    # in between, the guard stops some iterations part-way (on the CPU: 32, 7, 6 and 2 of 32
+    # steps kept) and the kept steps still train
+    _, mid, m_mid = _guard_run(0.05, iterations=4, lr=3e-3)
+    steps = m_mid["train/sgd_steps"]
+    assert (steps < PROBE_CFG.num_minibatches * PROBE_CFG.update_epochs).any() and steps.sum() > 0, steps
+    assert not all(np.array_equal(a, b) for a, b in zip(leaves(s0.params), leaves(mid.params)))

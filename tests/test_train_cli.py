@@ -456,3 +456,28 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(tmp_path, capsys):
                       + TINY_FLAGS + ["--encoder.d-model", "32"]) == 2
     assert "does not match this network" in capsys.readouterr().err
     assert os.listdir(other) == []  # refused before anything was written
+
+
+def test_the_best_evaluation_is_kept_and_eval_loads_it(tmp_path):
+    from rme_jax import failure_eval as fe
+    from rme_jax.checkpoint import CheckpointError
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 8)] + TINY_FLAGS
+    assert train.main(args + ["--eval-every", "1"]) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    evals = {r["iteration"]: r["eval/return"] for r in rows if "eval/return" in r}
+    best_it = max(evals, key=evals.get)
+    loaded = fe.load_run(run, best=True)
+    assert loaded.step == best_it
+    meta = driver.Checkpointer(os.path.join(run, driver.BEST_DIR)).read_meta()
+    assert meta["eval_return"] == evals[best_it]
+    # the kept params score what the training-time evaluation saw (same program, same keys)
+    fn = driver._make_eval(loaded.env, loaded.trainer)
+    keys = jax.random.split(jax.random.PRNGKey(10_000 + best_it), loaded.spec.num_seeds)
+    out = fn(loaded.params, jax.numpy.ones((loaded.env.layout.num_droppable,)), keys)
+    assert driver._eval_row(jax.device_get(out))["eval/return"] == pytest.approx(evals[best_it], rel=1e-6)
+    with pytest.raises(CheckpointError, match="best export"):
+        fe.load_run(run, step=best_it + 1, best=True)
+    shutil.rmtree(os.path.join(run, driver.BEST_DIR))
+    with pytest.raises(CheckpointError, match="no best export"):
+        fe.load_run(run, best=True)
