@@ -122,8 +122,8 @@ def main():
         print(f"{n:7d} {r['reset_compile_s'] + r['rollout_compile_s']:10.1f} {r['run_s']:8.3f} "
               f"{r['policy_steps_per_s']:15,.0f} {r['physics_steps_per_s']:16,.0f} {r['mean_reward']:7.3f} "
               f"{r['dones']:6d}", flush=True)
-    if args.out:
-        write(args.out, dict(meta=meta, results=rows))
+        if args.out:  # after each size: a run cut off by its limit keeps the sizes done
+            write(args.out, dict(meta=meta, results=rows))
 
 
 if __name__ == "__main__":
