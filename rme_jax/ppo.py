@@ -442,7 +442,9 @@ class PPOTrainer:
             params, opt_state, prev, stopped, kept = carry
             mb, k = mb_and_key
             grads, metrics = grad_fn(params, normalizer, mb, k)
-            metrics["grad_norm"] = optax.global_norm(grads)
+            metrics["grad_norm"] = optax.global_norm(grads)  # what the clip sees (before it)
+            for part in ("actor", "critic"):
+                metrics[f"grad_norm/{part}"] = optax.global_norm(grads[part])
             if guard:
                 # these params (the last step's result) already left the trust region on this
                 # minibatch: go back to the step's start and take no further step this iteration
@@ -489,6 +491,8 @@ class PPOTrainer:
         ok = jnp.isfinite(losses["grad_norm"])
         metrics = {k: jnp.sum(jnp.where(ok, v, 0.0)) / jnp.where(ok.any(), ok.sum(), jnp.nan)
                    for k, v in losses.items()}
+        metrics["train/approx_kl_max"] = jnp.where(  # the largest minibatch KL (before its step)
+            ok.any(), jnp.max(jnp.where(ok, losses["loss/approx_kl"], -jnp.inf)), jnp.nan)
         metrics.update(guard_metrics)
         metrics["train/skipped_updates"] = (opt_state.total_notfinite
                                             - ts.opt_state.total_notfinite).astype(jnp.float32)
