@@ -54,7 +54,12 @@ class Config:
     discount: float = field(0.995, "discount factor")
     gae_lambda: float = field(0.95, "GAE lambda")
     clip_eps: float = field(0.3, "PPO ratio clip")
-    learning_rate: float = field(1e-3, "Adam learning rate")
+    learning_rate: float = field(1e-3, "Adam learning rate (the initial one under --lr-schedule adaptive)")
+    lr_schedule: str = field("constant", "'constant', or 'adaptive': after each minibatch's KL "
+                                         "(before its step) the learning rate is divided by 1.5 "
+                                         "above 2 x desired_kl and multiplied by 1.5 below "
+                                         "desired_kl / 2, within [1e-5, 1e-2] (rsl_rl's rule)")
+    desired_kl: float = field(0.01, "the KL that --lr-schedule adaptive aims at")
     entropy_cost: float = field(1e-2, "entropy bonus weight")
     value_cost: float = field(0.5, "value loss weight")
     max_grad_norm: float = field(1.0, "global gradient-norm clip")
@@ -92,6 +97,10 @@ class Config:
     def __post_init__(self):
         if self.impute:
             imputation.parse_imputer(self.impute)  # raises on a bad spec
+        if self.lr_schedule not in ("constant", "adaptive"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'adaptive', not {self.lr_schedule!r}")
+        if self.lr_schedule == "adaptive" and not self.desired_kl > 0:
+            raise ValueError(f"lr_schedule 'adaptive' needs desired_kl > 0, not {self.desired_kl}")
         seqs = self.num_envs * self.rollouts_per_iteration
         if seqs % self.num_minibatches:
             raise ValueError(f"num_envs * rollouts_per_iteration = {seqs} is not divisible by "
@@ -183,6 +192,23 @@ def compute_gae(rewards, values, next_values, terminated, done, discount, lam):
     return adv, adv + values
 
 
+def learning_rate_of(opt_state) -> jax.Array:
+    """The current rate of an --lr-schedule adaptive optimiser state (apply_if_finite around
+    inject_hyperparams)."""
+    return opt_state.inner_state.hyperparams["learning_rate"]
+
+
+def adapt_learning_rate(opt_state, kl, desired_kl, low=1e-5, high=1e-2):
+    """rsl_rl's adaptive schedule: the rate / 1.5 when ``kl`` > 2 desired, x 1.5 when below half
+    of it, kept in [low, high]; a non-finite ``kl`` leaves it alone."""
+    lr = learning_rate_of(opt_state)
+    new = jnp.where(kl > 2.0 * desired_kl, jnp.maximum(lr / 1.5, low),
+                    jnp.where(kl < 0.5 * desired_kl, jnp.minimum(lr * 1.5, high), lr))
+    inner = opt_state.inner_state
+    inner = inner._replace(hyperparams=dict(inner.hyperparams, learning_rate=new.astype(lr.dtype)))
+    return opt_state._replace(inner_state=inner)
+
+
 def ppo_policy_loss(log_prob, old_log_prob, advantages, clip_eps):
     """Clipped surrogate, -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)), r = exp(lp - lp_old).
 
@@ -241,8 +267,12 @@ class PPOTrainer:
         # A minibatch whose gradient is not finite is skipped (params and Adam moments kept) and
         # counted in train/skipped_updates; only when a whole iteration's worth of updates in a
         # row fails do the NaNs go through, and the driver then stops at the last good checkpoint.
+        make_opt = lambda learning_rate: optax.chain(  # noqa: E731
+            optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(learning_rate))
+        if cfg.lr_schedule == "adaptive":  # the rate lives in the optimiser state (checkpointed)
+            make_opt = optax.inject_hyperparams(make_opt)
         self.optimizer = optax.apply_if_finite(
-            optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate)),
+            make_opt(learning_rate=cfg.learning_rate),
             max_consecutive_errors=cfg.num_minibatches * cfg.update_epochs)
         self.env_steps_per_iteration = cfg.env_steps_per_iteration
         self.num_iterations = cfg.num_iterations
@@ -451,6 +481,8 @@ class PPOTrainer:
                 over = ~stopped & (metrics["loss/approx_kl"] > cfg.kl_guard)
                 params, opt_state = keep(over, prev[0], params), keep(over, prev[1], opt_state)
                 stopped, kept = stopped | over, jnp.where(over, jnp.maximum(kept - 1, 0), kept)
+            if cfg.lr_schedule == "adaptive":
+                opt_state = adapt_learning_rate(opt_state, metrics["loss/approx_kl"], cfg.desired_kl)
             updates, new_opt = self.optimizer.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             if guard:
@@ -494,6 +526,8 @@ class PPOTrainer:
         metrics["train/approx_kl_max"] = jnp.where(  # the largest minibatch KL (before its step)
             ok.any(), jnp.max(jnp.where(ok, losses["loss/approx_kl"], -jnp.inf)), jnp.nan)
         metrics.update(guard_metrics)
+        if cfg.lr_schedule == "adaptive":
+            metrics["train/learning_rate"] = learning_rate_of(opt_state)
         metrics["train/skipped_updates"] = (opt_state.total_notfinite
                                             - ts.opt_state.total_notfinite).astype(jnp.float32)
         metrics.update({k: v.mean() for k, v in step_metrics.items()})

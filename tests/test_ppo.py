@@ -268,3 +268,26 @@ def test_the_kl_guard_undoes_the_step_that_leaves_the_trust_region():
     steps = m_mid["train/sgd_steps"]
     assert (steps < PROBE_CFG.num_minibatches * PROBE_CFG.update_epochs).any() and steps.sum() > 0, steps
     assert not all(np.array_equal(a, b) for a, b in zip(leaves(s0.params), leaves(mid.params)))
+
+
+def test_the_adaptive_learning_rate_follows_the_kl():
+    cfg = dataclasses.replace(PROBE_CFG, lr_schedule="adaptive", desired_kl=0.01, learning_rate=1e-3)
+    trainer = ppo.make_train(cfg, envs.make("probe-reach"))
+    opt = trainer.optimizer.init({"w": jnp.ones(3)})
+    lr = lambda o: float(ppo.learning_rate_of(o))  # noqa: E731
+    assert lr(opt) == pytest.approx(1e-3)
+    assert lr(ppo.adapt_learning_rate(opt, jnp.float32(0.05), 0.01)) == pytest.approx(1e-3 / 1.5)
+    assert lr(ppo.adapt_learning_rate(opt, jnp.float32(0.001), 0.01)) == pytest.approx(1.5e-3)
+    assert lr(ppo.adapt_learning_rate(opt, jnp.float32(0.01), 0.01)) == pytest.approx(1e-3)
+    assert lr(ppo.adapt_learning_rate(opt, jnp.float32(jnp.nan), 0.01)) == pytest.approx(1e-3)
+    high = ppo.adapt_learning_rate(opt, jnp.float32(0.0), 0.01, high=1.2e-3)
+    assert lr(high) == pytest.approx(1.2e-3)
+    # in training: too high a rate comes down, too low a rate goes up, and the rate is used
+    for start, moves_down in ((3e-2, True), (1e-6, False)):
+        c = dataclasses.replace(cfg, learning_rate=start, total_env_steps=64 * 20 * 4 * 2, chunk_iterations=2)
+        t = ppo.make_train(c, envs.make("probe-reach"))
+        state, m = jax.jit(lambda s: t.run_chunk(s, 2))(t.init(jax.random.PRNGKey(0)))
+        end = float(m["train/learning_rate"][-1])
+        assert (end < start) if moves_down else (end > start), (start, end)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        dataclasses.replace(cfg, lr_schedule="cosine")
