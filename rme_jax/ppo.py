@@ -66,7 +66,8 @@ class Config:
     kl_guard: float = field(0.0, "trust-region guard: once a minibatch's approx KL between the "
                                  "current and the behaviour policy exceeds this, the SGD step that "
                                  "took it there is undone and the iteration's remaining steps are "
-                                 "skipped (the last step is checked on the first minibatch); 0: off")
+                                 "skipped (the last step is checked on a minibatch-sized share "
+                                 "of the data); 0: off")
     reward_scaling: float = field(10.0, "rewards are multiplied by this before GAE")
     normalize_observations: bool = field(True, "running mean/std normalisation of observations")
     encoder: EncoderConfig = field(
@@ -488,7 +489,7 @@ class PPOTrainer:
             if guard:
                 new_params, new_opt = keep(stopped, params, new_params), keep(stopped, opt_state, new_opt)
                 kept = kept + (~stopped)
-            return (new_params, new_opt, (params, opt_state), stopped, kept), metrics
+            return (new_params, new_opt, (params, opt_state) if guard else (), stopped, kept), metrics
 
         def epoch(carry, k):
             k_perm, k_drop = jax.random.split(k)
@@ -497,7 +498,8 @@ class PPOTrainer:
                                     (tr, carry0, adv, targets))
             return jax.lax.scan(sgd_step, carry, (shuffled, jax.random.split(k_drop, cfg.num_minibatches)))
 
-        sgd0 = (ts.params, ts.opt_state, (ts.params, ts.opt_state), jnp.array(False), jnp.array(0))
+        sgd0 = (ts.params, ts.opt_state, (ts.params, ts.opt_state) if guard else (), jnp.array(False),
+                jnp.array(0))
         (params, opt_state, prev, stopped, kept), losses = jax.lax.scan(
             epoch, sgd0, jax.random.split(k_update, cfg.update_epochs))
         guard_metrics = {}
