@@ -4,7 +4,8 @@
 Each ``--entry`` is one method on one task: ``LABEL=RUN_DIR`` plus optional ``,key=value``
 options: ``impute=ARCH:H`` (the learned-imputation baseline on that run's policy, e.g.
 ``impute=mlp:10``, ``impute=lstm:10``), ``data=RUN_DIR`` (whose policy collects the imputer's
-data; the paper uses the RME run's), ``policy_seed=all`` (pool every trained seed). Imputers are
+data; the paper uses the RME run's), ``policy_seed=all`` (pool every trained seed), ``best=1``
+(the run's best-evaluated policy, ``RUN_DIR/best``, instead of its latest). Imputers are
 trained once and cached in the run directory (``imputer_<arch>-h<H>[-data-<data run>]/``).
 
   python benchmarks/failure_tables.py --out $OUT/tables \\
@@ -42,7 +43,8 @@ TABLE1_EXTRA = ("left_shin,right_shin", "all")  # Table 1 rows beyond none and e
 def parse_entry(text: str) -> dict:
     head, *opts = text.split(",")
     label, path = head.split("=", 1) if "=" in head else (None, head)
-    entry = {"label": label, "run": path.strip(), "impute": None, "data": None, "policy_seed": 0}
+    entry = {"label": label, "run": path.strip(), "impute": None, "data": None, "policy_seed": 0,
+             "best": False}
     for opt in opts:
         key, _, value = opt.partition("=")
         key, value = key.strip(), value.strip()
@@ -53,13 +55,18 @@ def parse_entry(text: str) -> dict:
             entry["data"] = value
         elif key == "policy_seed":
             entry["policy_seed"] = None if value == "all" else int(value)
+        elif key == "best":
+            if value not in ("0", "1"):
+                raise SystemExit(f"best takes 0 or 1, not {value!r}, in {text!r}")
+            entry["best"] = value == "1"
         else:
-            raise SystemExit(f"unknown entry option {key!r} in {text!r}; valid: impute, data, policy_seed")
+            raise SystemExit(f"unknown entry option {key!r} in {text!r}; valid: impute, data, "
+                             f"policy_seed, best")
     return entry
 
 
 def evaluate_entry(entry: dict, args, log=print) -> dict:
-    run = fe.load_run(entry["run"])
+    run = fe.load_run(entry["run"], best=entry["best"])
     layout = run.env.layout
     spec = "none;each" + (";" + ";".join(TABLE1_EXTRA) if run.spec.env == "cassie" else "")
     failures = fe.parse_failures(layout, spec)
@@ -78,6 +85,7 @@ def evaluate_entry(entry: dict, args, log=print) -> dict:
     log(f"{label}: {run.run_dir} ({run.spec.env}), {len(failures)} failures")
     result = fe.evaluate_failures(run, failures, settings, agent, wrap)
     out = {"label": label, "run": run.run_dir, "env": run.spec.env, "checkpoint_step": run.step,
+           "checkpoint": "best" if entry["best"] else "latest",
            "rows": result["rows"], "summary": result["summary"], "timing": result["timing"]}
     if run.spec.env == "cassie":
         out["commandability"], out["commandability_note"] = fe.commandability(
@@ -149,7 +157,7 @@ def plot_figure3(results: list[dict], path: str, title: str) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--entry", action="append", required=True, help="LABEL=RUN_DIR[,impute=ARCH:H][,data=RUN_DIR]")
+    p.add_argument("--entry", action="append", required=True, help="LABEL=RUN_DIR[,impute=ARCH:H][,data=RUN_DIR][,policy_seed=N|all][,best=1]")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seeds", type=int, default=3)
@@ -182,7 +190,8 @@ def main(argv=None) -> int:
             md.append(f"- {r['label']}: {r['commandability_note']}")
     md += ["## Per-failure returns", ""]
     for r in results:
-        md += [f"### {r['label']} ({r['env']}, {r['run']}, step {r['checkpoint_step']})", "",
+        md += [f"### {r['label']} ({r['env']}, {r['run']}, {r.get('checkpoint', 'latest')} step "
+               f"{r['checkpoint_step']})", "",
                evaluation.markdown_table(r["rows"], fe.ROW_COLS, fe.ROW_HEADERS), ""]
     with open(os.path.join(args.out, "failure_tables.md"), "w") as f:
         f.write("\n".join(md) + "\n")

@@ -315,6 +315,12 @@ def test_failure_tables_script_on_a_tiny_run(probe_run, tmp_path):
     for f in ("fig3_probe-reach.png", "fig8_probe-reach.png", "failure_tables.json"):
         assert os.path.getsize(os.path.join(out, f)) > 0
     assert os.path.isfile(os.path.join(probe_run, "imputer_mlp-h3", "imputer.json"))  # cached
+    # best=1 picks the run's best export; this run never evaluated during training, so has none
+    assert failure_tables.parse_entry(f"B={probe_run},best=1")["best"] is True
+    with pytest.raises(SystemExit, match="best takes 0 or 1"):
+        failure_tables.parse_entry(f"B={probe_run},best=yes")
+    with pytest.raises(fe.CheckpointError, match="no best export"):
+        failure_tables.main(["--out", out, "--entry", f"B={probe_run},best=1"])
 
 
 def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, loaded, tmp_path):
