@@ -89,14 +89,16 @@ def load_run(run_dir: str | None = None, step: int | None = None, env: str | Non
     use_export = False
     if best:
         best_dir = os.path.join(run_dir, driver.BEST_DIR)
-        steps = Checkpointer(best_dir, max_to_keep=1).steps() if os.path.isdir(best_dir) else []
+        # (a Checkpointer creates its directory: only open one that exists)
+        best_ckpt = Checkpointer(best_dir, max_to_keep=1) if os.path.isdir(best_dir) else None
+        steps = best_ckpt.steps() if best_ckpt is not None else []
         if not steps:
             raise CheckpointError(f"run {run_dir} has no best export ({best_dir}): it was never "
                                   f"evaluated, or predates best exports; evaluate its latest "
                                   f"checkpoint instead")
         if step is not None and step not in steps:
             raise CheckpointError(f"the best export of {run_dir} is step {steps[-1]}, not {step}")
-        ckpt, use_export, export_dir = Checkpointer(best_dir, max_to_keep=1), True, None
+        ckpt, use_export, export_dir = best_ckpt, True, None
     if export_dir is not None and os.path.isdir(export_dir):
         export = Checkpointer(export_dir, max_to_keep=1)
         if export.steps() and (step is None and (not ckpt.steps() or export.latest_step()

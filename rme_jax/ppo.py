@@ -471,6 +471,7 @@ class PPOTrainer:
 
         def sgd_step(carry, mb_and_key):
             params, opt_state, prev, stopped, kept = carry
+            active = ~stopped  # no step was refused yet this iteration
             mb, k = mb_and_key
             grads, metrics = grad_fn(params, normalizer, mb, k)
             metrics["grad_norm"] = optax.global_norm(grads)  # what the clip sees (before it)
@@ -482,8 +483,9 @@ class PPOTrainer:
                 over = ~stopped & (metrics["loss/approx_kl"] > cfg.kl_guard)
                 params, opt_state = keep(over, prev[0], params), keep(over, prev[1], opt_state)
                 stopped, kept = stopped | over, jnp.where(over, jnp.maximum(kept - 1, 0), kept)
-            if cfg.lr_schedule == "adaptive":
-                opt_state = adapt_learning_rate(opt_state, metrics["loss/approx_kl"], cfg.desired_kl)
+            if cfg.lr_schedule == "adaptive":  # once more on the refusing step, then no longer
+                opt_state = keep(active, adapt_learning_rate(opt_state, metrics["loss/approx_kl"],
+                                                             cfg.desired_kl), opt_state)
             updates, new_opt = self.optimizer.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             if guard:

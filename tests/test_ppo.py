@@ -291,3 +291,16 @@ def test_the_adaptive_learning_rate_follows_the_kl():
         assert (end < start) if moves_down else (end > start), (start, end)
     with pytest.raises(ValueError, match="lr_schedule"):
         dataclasses.replace(cfg, lr_schedule="cosine")
+
+
+def test_the_adaptive_rate_stops_adapting_once_the_guard_stops_the_iteration():
+    # a guard below any KL refuses the second step; the rate changes on the first step and on
+    # the refusing one (at most x1.5 each), not on each of the 30 skipped minibatches (there the
+    # KL of the restored start params is ~0, so an unchecked rule would raise the rate to its
+    # 1e-2 ceiling)
+    cfg = dataclasses.replace(PROBE_CFG, lr_schedule="adaptive", learning_rate=1e-4, kl_guard=1e-12,
+                              total_env_steps=64 * 20 * 4, chunk_iterations=1)
+    t = ppo.make_train(cfg, envs.make("probe-reach"))
+    _, m = jax.jit(lambda s: t.run_chunk(s, 1))(t.init(jax.random.PRNGKey(0)))
+    lr = float(m["train/learning_rate"][-1])
+    assert any(lr == pytest.approx(1e-4 * 1.5**a, rel=1e-5) for a in range(-2, 3)), lr
