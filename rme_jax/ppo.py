@@ -63,11 +63,15 @@ class Config:
     entropy_cost: float = field(1e-2, "entropy bonus weight")
     value_cost: float = field(0.5, "value loss weight")
     max_grad_norm: float = field(1.0, "global gradient-norm clip")
-    kl_guard: float = field(0.0, "trust-region guard: once a minibatch's approx KL between the "
-                                 "current and the behaviour policy exceeds this, the SGD step that "
-                                 "took it there is undone and the iteration's remaining steps are "
-                                 "skipped (the last step is checked on a minibatch-sized share "
-                                 "of the data); 0: off")
+    clip_per_network: bool = field(False, "clip the actor's and the critic's gradients to "
+                                          "max_grad_norm each rather than jointly (jointly, the "
+                                          "critic's norm, up to 13,000 in an H100 walker run "
+                                          "against the actor's 0.1-3.7, sets the actor's step)")
+    kl_guard: float = field(0.0, "early stop of the SGD epochs (stable-baselines3's target_kl "
+                                 "rule): once a minibatch's approx KL between the current and the "
+                                 "behaviour policy exceeds this, measured before its step and after "
+                                 "at least one step of the iteration, that step and the iteration's "
+                                 "remaining steps are skipped; the steps taken stay; 0: off")
     reward_scaling: float = field(10.0, "rewards are multiplied by this before GAE")
     normalize_observations: bool = field(True, "running mean/std normalisation of observations")
     encoder: EncoderConfig = field(
@@ -119,9 +123,12 @@ def preset(env_name: str, small: bool = False) -> Config:
         # Playground's losses and rates, with 4x the envs and 1/8 of the gradient steps per env
         # step: walker-walk reached eval return 933.7 at 31.5M env steps, 166.8 s after process
         # start, on one H200 (benchmarks/RESULTS.md, 2026-12-16).
-        # kl_guard: an H100 run of these settings reached 928.8 at 23.6M env steps, then one
-        # iteration's update left the trust region (mean approx KL 5.2, then 18) and the policy
-        # collapsed to return 22 (benchmarks/RESULTS.md, 2026-12-17); typical KLs were 0.01-0.05.
+        # kl_guard: an H100 run of these settings without it reached 928.8 at 23.6M env steps,
+        # then one iteration's update left the trust region (mean approx KL 5.2, then 18) and the
+        # policy collapsed to return 22; typical KLs were 0.01-0.05. A guard that undid the step
+        # crossing 0.1 stalled instead (623.2 at 31.5M; from 20M env steps on most iterations
+        # kept 0-5 steps, the restored Adam state repeating the refused step), hence the rule
+        # that keeps the steps taken (benchmarks/RESULTS.md, 2026-12-17).
         cfg = Config(num_envs=8192, unroll_length=20, rollouts_per_iteration=2, num_minibatches=16,
                      update_epochs=4, chunk_iterations=8, eval_every=3, kl_guard=0.1)
     else:
@@ -210,6 +217,17 @@ def adapt_learning_rate(opt_state, kl, desired_kl, low=1e-5, high=1e-2):
     return opt_state._replace(inner_state=inner)
 
 
+def gradient_clip(max_norm: float, per_network: bool) -> optax.GradientTransformation:
+    """Clip {'actor', 'critic'} gradients to ``max_norm``: their joint global norm, or each
+    network's own (``per_network``)."""
+    clip = optax.clip_by_global_norm(max_norm)
+    if not per_network:
+        return clip
+    return optax.multi_transform(
+        {"actor": clip, "critic": clip},
+        lambda params: {part: jax.tree.map(lambda _, p=part: p, sub) for part, sub in params.items()})
+
+
 def ppo_policy_loss(log_prob, old_log_prob, advantages, clip_eps):
     """Clipped surrogate, -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)), r = exp(lp - lp_old).
 
@@ -269,7 +287,7 @@ class PPOTrainer:
         # counted in train/skipped_updates; only when a whole iteration's worth of updates in a
         # row fails do the NaNs go through, and the driver then stops at the last good checkpoint.
         make_opt = lambda learning_rate: optax.chain(  # noqa: E731
-            optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(learning_rate))
+            gradient_clip(cfg.max_grad_norm, cfg.clip_per_network), optax.adam(learning_rate))
         if cfg.lr_schedule == "adaptive":  # the rate lives in the optimiser state (checkpointed)
             make_opt = optax.inject_hyperparams(make_opt)
         self.optimizer = optax.apply_if_finite(
@@ -470,7 +488,7 @@ class PPOTrainer:
         keep = lambda c, a, b: jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)  # noqa: E731
 
         def sgd_step(carry, mb_and_key):
-            params, opt_state, prev, stopped, kept = carry
+            params, opt_state, stopped, kept = carry
             active = ~stopped  # no step was refused yet this iteration
             mb, k = mb_and_key
             grads, metrics = grad_fn(params, normalizer, mb, k)
@@ -478,11 +496,12 @@ class PPOTrainer:
             for part in ("actor", "critic"):
                 metrics[f"grad_norm/{part}"] = optax.global_norm(grads[part])
             if guard:
-                # these params (the last step's result) already left the trust region on this
-                # minibatch: go back to the step's start and take no further step this iteration
-                over = ~stopped & (metrics["loss/approx_kl"] > cfg.kl_guard)
-                params, opt_state = keep(over, prev[0], params), keep(over, prev[1], opt_state)
-                stopped, kept = stopped | over, jnp.where(over, jnp.maximum(kept - 1, 0), kept)
+                # the steps taken so far left the trust region on this minibatch: they stay, this
+                # and the remaining steps of the iteration are skipped. Before the first step the
+                # KL is 0 up to numerics, so every iteration takes at least one step: the state
+                # (params and Adam moments) always moves on, never repeating a refused step.
+                over = active & (kept > 0) & (metrics["loss/approx_kl"] > cfg.kl_guard)
+                stopped = stopped | over
             if cfg.lr_schedule == "adaptive":  # once more on the refusing step, then no longer
                 opt_state = keep(active, adapt_learning_rate(opt_state, metrics["loss/approx_kl"],
                                                              cfg.desired_kl), opt_state)
@@ -491,7 +510,7 @@ class PPOTrainer:
             if guard:
                 new_params, new_opt = keep(stopped, params, new_params), keep(stopped, opt_state, new_opt)
                 kept = kept + (~stopped)
-            return (new_params, new_opt, (params, opt_state) if guard else (), stopped, kept), metrics
+            return (new_params, new_opt, stopped, kept), metrics
 
         def epoch(carry, k):
             k_perm, k_drop = jax.random.split(k)
@@ -500,20 +519,17 @@ class PPOTrainer:
                                     (tr, carry0, adv, targets))
             return jax.lax.scan(sgd_step, carry, (shuffled, jax.random.split(k_drop, cfg.num_minibatches)))
 
-        sgd0 = (ts.params, ts.opt_state, (ts.params, ts.opt_state) if guard else (), jnp.array(False),
-                jnp.array(0))
-        (params, opt_state, prev, stopped, kept), losses = jax.lax.scan(
+        sgd0 = (ts.params, ts.opt_state, jnp.array(False), jnp.array(0))
+        (params, opt_state, stopped, kept), losses = jax.lax.scan(
             epoch, sgd0, jax.random.split(k_update, cfg.update_epochs))
         guard_metrics = {}
         if guard:
-            # the iteration's last step, checked on a minibatch-sized share of the sequences
+            # where the iteration's update ended, on a minibatch-sized share of the sequences
             share = jax.tree.map(lambda x: x[:num_seq // cfg.num_minibatches], (tr, carry0, adv, targets))
             kl_end = self._loss(params, normalizer, share, jax.random.fold_in(k_update, 1))[1]["loss/approx_kl"]
-            over = ~stopped & (kl_end > cfg.kl_guard)
-            params, opt_state = keep(over, prev[0], params), keep(over, prev[1], opt_state)
-            guard_metrics = {"train/sgd_steps": (kept - over).astype(jnp.float32),
-                             "train/kl_guard_stop": (stopped | over).astype(jnp.float32),
-                             "train/kl_end": kl_end}  # before that last check
+            guard_metrics = {"train/sgd_steps": kept.astype(jnp.float32),
+                             "train/kl_guard_stop": stopped.astype(jnp.float32),
+                             "train/kl_end": kl_end}
 
         imputer, imputer_opt = ts.imputer, ts.imputer_opt
         if self.imputer is not None:

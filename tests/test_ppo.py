@@ -6,6 +6,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import envs
@@ -248,26 +249,58 @@ def _guard_run(kl_guard, iterations=2, lr=3e-2):
     return state0, state, jax.device_get(m)
 
 
-def test_the_kl_guard_undoes_the_step_that_leaves_the_trust_region():
+def test_the_kl_guard_stops_the_epochs_and_keeps_the_steps_taken():
     leaves = lambda t: [np.asarray(x) for x in jax.tree.leaves(t)]  # noqa: E731
-    # a guard below any real KL: every step is undone, so neither params nor Adam moments move
-    s0, s, m = _guard_run(1e-12, iterations=1)
-    for a, b in zip(leaves((s0.params, s0.opt_state)), leaves((s.params, s.opt_state))):
-        np.testing.assert_array_equal(a, b)
-    assert m["train/sgd_steps"].tolist() == [0.0] and m["train/kl_guard_stop"].tolist() == [1.0]
+    adam_steps = lambda s: int(optax.tree_utils.tree_get(s.opt_state, "count"))  # noqa: E731
+    full = PROBE_CFG.num_minibatches * PROBE_CFG.update_epochs
+    # a guard below any real KL: each iteration takes its first step (before it the KL is 0)
+    # and no other; the state moves on every iteration, so no refused step is repeated (an H100
+    # run whose guard undid the crossing step stalled: the restored Adam moments proposed the
+    # same refused step iteration after iteration)
+    s0, s, m = _guard_run(1e-12, iterations=3)
+    assert m["train/sgd_steps"].tolist() == [1.0, 1.0, 1.0], m["train/sgd_steps"]
+    assert m["train/kl_guard_stop"].tolist() == [1.0, 1.0, 1.0]
+    assert adam_steps(s0) == 0 and adam_steps(s) == 3
+    assert not any(np.array_equal(a, b) for a, b in zip(leaves(s0.params["actor"]), leaves(s.params["actor"])))
+    assert (m["train/kl_end"] > 0).all() and np.isfinite(m["train/kl_end"]).all()
     # a guard no step reaches changes nothing against no guard at all
     _, off, m_off = _guard_run(0.0)
     _, high, m_high = _guard_run(1e9)
     for a, b in zip(leaves(off.params), leaves(high.params)):
         np.testing.assert_array_equal(a, b)
-    assert (m_high["train/sgd_steps"] == PROBE_CFG.num_minibatches * PROBE_CFG.update_epochs).all()
+    assert (m_high["train/sgd_steps"] == full).all() and adam_steps(high) == 2 * full
     assert "train/sgd_steps" not in m_off
-    # in between, the guard stops some iterations part-way (on the CPU: 32, 7, 6 and 2 of 32
-    # steps kept) and the kept steps still train
+    # in between, the guard stops some iterations part-way and the kept steps are the Adam steps
     _, mid, m_mid = _guard_run(0.05, iterations=4, lr=3e-3)
     steps = m_mid["train/sgd_steps"]
-    assert (steps < PROBE_CFG.num_minibatches * PROBE_CFG.update_epochs).any() and steps.sum() > 0, steps
-    assert not all(np.array_equal(a, b) for a, b in zip(leaves(s0.params), leaves(mid.params)))
+    print("kept steps per iteration at guard 0.05:", steps)
+    assert (steps < full).any() and (steps >= 1).all(), steps
+    assert adam_steps(mid) == int(steps.sum())
+    # a stopped iteration stopped on a KL above the guard, measured before the skipped step
+    stopped = m_mid["train/kl_guard_stop"] > 0.5
+    assert (m_mid["train/approx_kl_max"][stopped] > 0.05).all()
+
+
+def test_per_network_clipping_keeps_the_critic_from_scaling_the_actor_step():
+    grads = {"actor": {"w": jnp.array([0.3, 0.4])}, "critic": {"w": jnp.array([600.0, 800.0])}}
+    joint, per = ppo.gradient_clip(1.0, False), ppo.gradient_clip(1.0, True)
+    out_joint, _ = joint.update(grads, joint.init(grads))
+    out_per, _ = per.update(grads, per.init(grads))
+    # jointly the norm is ~1000, so the actor's 0.5 is scaled by 1/1000
+    np.testing.assert_allclose(out_joint["actor"]["w"], grads["actor"]["w"] / math.hypot(0.5, 1000.0), rtol=1e-5)
+    # per network: the actor's 0.5 passes unchanged, the critic is clipped to norm 1
+    np.testing.assert_allclose(out_per["actor"]["w"], grads["actor"]["w"], rtol=1e-6)
+    np.testing.assert_allclose(out_per["critic"]["w"], [0.6, 0.8], rtol=1e-5)
+    # in training: finite, and a different path from the joint clip
+    runs = {}
+    for flag in (False, True):
+        cfg = dataclasses.replace(PROBE_CFG, clip_per_network=flag, total_env_steps=64 * 20 * 4 * 2,
+                                  chunk_iterations=2)
+        t = ppo.make_train(cfg, envs.make("probe-reach"))
+        state, m = jax.jit(lambda s: t.run_chunk(s, 2))(t.init(jax.random.PRNGKey(0)))
+        assert np.isfinite(np.asarray(m["loss/policy"])).all()
+        runs[flag] = [np.asarray(x) for x in jax.tree.leaves(state.params["actor"])]
+    assert not all(np.allclose(a, b) for a, b in zip(runs[False], runs[True]))
 
 
 def test_the_adaptive_learning_rate_follows_the_kl():
