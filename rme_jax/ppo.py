@@ -123,14 +123,15 @@ def preset(env_name: str, small: bool = False) -> Config:
         # Playground's losses and rates, with 4x the envs and 1/8 of the gradient steps per env
         # step: walker-walk reached eval return 933.7 at 31.5M env steps, 166.8 s after process
         # start, on one H200 (benchmarks/RESULTS.md, 2026-12-16).
-        # kl_guard: an H100 run of these settings without it reached 928.8 at 23.6M env steps,
-        # then one iteration's update left the trust region (mean approx KL 5.2, then 18) and the
-        # policy collapsed to return 22; typical KLs were 0.01-0.05. A guard that undid the step
-        # crossing 0.1 stalled instead (623.2 at 31.5M; from 20M env steps on most iterations
-        # kept 0-5 steps, the restored Adam state repeating the refused step), hence the rule
-        # that keeps the steps taken (benchmarks/RESULTS.md, 2026-12-17).
+        # An H100 run of these settings reached 928.8 at 23.6M env steps (137.0 s), then one
+        # iteration's update left the trust region (mean approx KL 5.2, then 18) and the policy
+        # collapsed to return 22; the best evaluation is exported to RUN/best for that reason.
+        # No KL guard by default: at kl_guard=0.1 a guard that undid the step crossing it
+        # stalled (623.2 at 31.5M, H100, 2026-12-17), and one that keeps the steps taken
+        # (stable-baselines3's rule) learned too slowly (best 669.2 in 55.1M env steps, H200,
+        # 2026-12-19); benchmarks/RESULTS.md has both runs.
         cfg = Config(num_envs=8192, unroll_length=20, rollouts_per_iteration=2, num_minibatches=16,
-                     update_epochs=4, chunk_iterations=8, eval_every=3, kl_guard=0.1)
+                     update_epochs=4, chunk_iterations=8, eval_every=3)
     else:
         cfg = Config()
     if small:
