@@ -544,6 +544,12 @@ class PPOTrainer:
         ok = jnp.isfinite(losses["grad_norm"])
         metrics = {k: jnp.sum(jnp.where(ok, v, 0.0)) / jnp.where(ok.any(), ok.sum(), jnp.nan)
                    for k, v in losses.items()}
+        # the size of this iteration's change of each network's parameters: with the gradients
+        # clipped jointly, the critic's norm rescales the actor's gradient from step to step,
+        # and Adam turns a run of small rescalings into large steps
+        for part in ("actor", "critic"):
+            metrics[f"train/{part}_step_norm"] = optax.global_norm(
+                jax.tree.map(jnp.subtract, params[part], ts.params[part]))
         metrics["train/approx_kl_max"] = jnp.where(  # the largest minibatch KL (before its step)
             ok.any(), jnp.max(jnp.where(ok, losses["loss/approx_kl"], -jnp.inf)), jnp.nan)
         metrics.update(guard_metrics)

@@ -303,6 +303,19 @@ def test_per_network_clipping_keeps_the_critic_from_scaling_the_actor_step():
     assert not all(np.allclose(a, b) for a, b in zip(runs[False], runs[True]))
 
 
+def test_the_step_norms_are_each_networks_parameter_change_over_an_iteration():
+    t = ppo.make_train(dataclasses.replace(PROBE_CFG, total_env_steps=64 * 20 * 4 * 2),
+                       envs.make("probe-reach"))
+    s0 = t.init(jax.random.PRNGKey(0))
+    s1, m = jax.jit(lambda s: t.run_chunk(s, 1))(s0)
+    for part in ("actor", "critic"):
+        change = [np.asarray(a, np.float64) - np.asarray(b, np.float64) for a, b in
+                  zip(jax.tree.leaves(s1.params[part]), jax.tree.leaves(s0.params[part]))]
+        expected = math.sqrt(sum(float(np.sum(c * c)) for c in change))
+        assert expected > 0
+        np.testing.assert_allclose(float(m[f"train/{part}_step_norm"][0]), expected, rtol=1e-4)
+
+
 def test_the_adaptive_learning_rate_follows_the_kl():
     cfg = dataclasses.replace(PROBE_CFG, lr_schedule="adaptive", desired_kl=0.01, learning_rate=1e-3)
     trainer = ppo.make_train(cfg, envs.make("probe-reach"))
