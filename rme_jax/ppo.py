@@ -129,7 +129,9 @@ def preset(env_name: str, small: bool = False) -> Config:
         # No KL guard by default: at kl_guard=0.1 a guard that undid the step crossing it
         # stalled (623.2 at 31.5M, H100, 2026-12-17), and one that keeps the steps taken
         # (stable-baselines3's rule) learned too slowly (best 669.2 in 55.1M env steps, H200,
-        # 2026-12-19); benchmarks/RESULTS.md has both runs.
+        # 2026-12-19); benchmarks/RESULTS.md has both runs. On the CPU preset the KL-adaptive
+        # rate (--lr-schedule adaptive --desired-kl 0.02) removed the KL spikes, which were large
+        # actor steps, on two seeds (RESULTS.md, 2026-12-20); its GPU run is owed.
         cfg = Config(num_envs=8192, unroll_length=20, rollouts_per_iteration=2, num_minibatches=16,
                      update_epochs=4, chunk_iterations=8, eval_every=3)
     else:
