@@ -546,9 +546,8 @@ class PPOTrainer:
         ok = jnp.isfinite(losses["grad_norm"])
         metrics = {k: jnp.sum(jnp.where(ok, v, 0.0)) / jnp.where(ok.any(), ok.sum(), jnp.nan)
                    for k, v in losses.items()}
-        # the size of this iteration's change of each network's parameters: with the gradients
-        # clipped jointly, the critic's norm rescales the actor's gradient from step to step,
-        # and Adam turns a run of small rescalings into large steps
+        # the size of this iteration's change of each network's parameters (on the CPU preset
+        # the KL spikes were large actor steps: benchmarks/RESULTS.md, 2026-12-20)
         for part in ("actor", "critic"):
             metrics[f"train/{part}_step_norm"] = optax.global_norm(
                 jax.tree.map(jnp.subtract, params[part], ts.params[part]))
