@@ -22,6 +22,14 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 # Run directories live in the repo's ignored runs/device/: they survive between calls for as long
 # as the machine stays warm (a call made right after the last one), so a run resumes there.
 RUNS=${RUNS:-$PWD/runs/device}
+# JAX_CACHE=1: XLA's persistent compilation cache in $RUNS/jax_cache (runs/device/jax_cache), so a run resumed on
+# the still-warm machine skips its compile (Cassie's first chunk took 236.9 s on an H200, most
+# of it compilation, 2026-12-20). Off by default: a cached compile would shorten the
+# "including compilation" times that the side-by-side figures report.
+if [ -n "${JAX_CACHE:-}" ]; then
+  export JAX_COMPILATION_CACHE_DIR=$RUNS/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+  mkdir -p "$JAX_COMPILATION_CACHE_DIR"; echo "compilation cache: $JAX_COMPILATION_CACHE_DIR ($(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1))"
+fi
 copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training checkpoints
   [ -d "$2" ] || return
   mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints --exclude='./set_aside/*/checkpoints' .) | tar xf - -C "$OUT/runs/$1"
@@ -116,10 +124,13 @@ for item in "$@"; do
     tdmpc2|tdmpc2-*)
       # a full TD-MPC2 walker run through the training driver (runs/<step>); the curve benchmark
       # with updates/s and memory is benchmarks/tdmpc2_walker.py (step tdmpc2-bench)
-      if [ "$step" = tdmpc2-bench ]; then
-        # checkpoints in $RUNS/tdmpc2-bench: the same step on a still-warm machine resumes there
-        timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${TDMPC2_BENCH:-} --ckpt-dir $RUNS/tdmpc2-bench \
-          --max-seconds $(( limit - 40 )) --out "$OUT/tdmpc2_walker.json"
+      if [ "$step" = tdmpc2-bench ] || [ "${step#tdmpc2-bench-}" != "$step" ]; then
+        # flags from $TDMPC2_BENCH (tdmpc2-bench-run: $TDMPC2_BENCH_RUN, and so on); checkpoints
+        # in $RUNS/STEP: the same step on a still-warm machine resumes there
+        var=$(echo "$step" | tr 'a-z-' 'A-Z_'); out=tdmpc2_walker.json
+        [ "$step" = tdmpc2-bench ] || out=$step.json
+        timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${!var:-} --ckpt-dir $RUNS/$step \
+          --max-seconds $(( limit - 40 )) --out "$OUT/$out"
       else
         train_step "$step" "$limit" walker-walk tdmpc2
       fi ;;

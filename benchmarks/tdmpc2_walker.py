@@ -123,14 +123,17 @@ class Run:
         if self.ckpt is not None and self.ckpt.latest_step() is not None:
             like = jax.eval_shape(self.trainer.init, k_init)
             state, meta = self.ckpt.restore(like, expect={"env": args.env, "algo": "tdmpc2"})
-            # Uncommitted arrays, as a fresh state's: the same program (and XLA cache entry).
-            self.state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
+            self.state = state
             self.record.update(curve=meta["curve"], train_episodes=meta["train_episodes"],
                                resumed_from=int(self.state.iteration))
             self.prior_wall, self.prior_train = meta["wall_s"], meta["train_s"]
             print(f"resumed at iteration {int(self.state.iteration)}", flush=True)
         else:
             self.state = jax.jit(self.trainer.init)(k_init)
+        # A fresh and a restored state both go through host memory (no weak types, no committed
+        # device), so they compile to the same program and a resumed run hits the XLA cache
+        # (JAX_CACHE=1 in device_session.sh); before, only the restored one did, and missed.
+        self.state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), self.state)
         t = time.time()
         self.chunk = jax.jit(self.trainer.run_chunk, donate_argnums=0).lower(self.state).compile()
         self.compile_s = time.time() - t

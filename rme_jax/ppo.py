@@ -58,8 +58,12 @@ class Config:
     lr_schedule: str = field("constant", "'constant', or 'adaptive': after each minibatch's KL "
                                          "(before its step) the learning rate is divided by 1.5 "
                                          "above 2 x desired_kl and multiplied by 1.5 below "
-                                         "desired_kl / 2, within [1e-5, 1e-2] (rsl_rl's rule)")
+                                         "desired_kl / 2, within [lr_min, lr_max] (rsl_rl's rule)")
     desired_kl: float = field(0.01, "the KL that --lr-schedule adaptive aims at")
+    lr_min: float = field(1e-5, "lower bound of the --lr-schedule adaptive rate (rsl_rl: 1e-5)")
+    lr_max: float = field(1e-2, "upper bound of the --lr-schedule adaptive rate (rsl_rl: 1e-2; "
+                                "on an H200 walker run at 1e-2 the rate swung between the bounds, "
+                                "benchmarks/RESULTS.md, 2026-12-20)")
     entropy_cost: float = field(1e-2, "entropy bonus weight")
     value_cost: float = field(0.5, "value loss weight")
     max_grad_norm: float = field(1.0, "global gradient-norm clip")
@@ -106,6 +110,9 @@ class Config:
             raise ValueError(f"lr_schedule must be 'constant' or 'adaptive', not {self.lr_schedule!r}")
         if self.lr_schedule == "adaptive" and not self.desired_kl > 0:
             raise ValueError(f"lr_schedule 'adaptive' needs desired_kl > 0, not {self.desired_kl}")
+        if self.lr_schedule == "adaptive" and not 0 < self.lr_min <= self.learning_rate <= self.lr_max:
+            raise ValueError("lr_schedule 'adaptive' needs 0 < lr_min <= learning_rate <= lr_max, not "
+                             f"{self.lr_min}, {self.learning_rate}, {self.lr_max}")
         seqs = self.num_envs * self.rollouts_per_iteration
         if seqs % self.num_minibatches:
             raise ValueError(f"num_envs * rollouts_per_iteration = {seqs} is not divisible by "
@@ -131,7 +138,9 @@ def preset(env_name: str, small: bool = False) -> Config:
         # (stable-baselines3's rule) learned too slowly (best 669.2 in 55.1M env steps, H200,
         # 2026-12-19); benchmarks/RESULTS.md has both runs. On the CPU preset the KL-adaptive
         # rate (--lr-schedule adaptive --desired-kl 0.02) removed the KL spikes, which were large
-        # actor steps, on two seeds (RESULTS.md, 2026-12-20); its GPU run is owed.
+        # actor steps, on two seeds (RESULTS.md, 2026-12-20); on an H200 the same rule, between
+        # rsl_rl's bounds [1e-5, 1e-2], swung from bound to bound within iterations and learned
+        # too slowly (best 366.3 in 39.3M env steps, 2026-12-20), so the rate stays constant.
         cfg = Config(num_envs=8192, unroll_length=20, rollouts_per_iteration=2, num_minibatches=16,
                      update_epochs=4, chunk_iterations=8, eval_every=3)
     else:
@@ -507,7 +516,8 @@ class PPOTrainer:
                 stopped = stopped | over
             if cfg.lr_schedule == "adaptive":  # once more on the refusing step, then no longer
                 opt_state = keep(active, adapt_learning_rate(opt_state, metrics["loss/approx_kl"],
-                                                             cfg.desired_kl), opt_state)
+                                                             cfg.desired_kl, cfg.lr_min,
+                                                             cfg.lr_max), opt_state)
             updates, new_opt = self.optimizer.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             if guard:

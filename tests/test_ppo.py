@@ -329,14 +329,24 @@ def test_the_adaptive_learning_rate_follows_the_kl():
     high = ppo.adapt_learning_rate(opt, jnp.float32(0.0), 0.01, high=1.2e-3)
     assert lr(high) == pytest.approx(1.2e-3)
     # in training: too high a rate comes down, too low a rate goes up, and the rate is used
-    for start, moves_down in ((3e-2, True), (1e-6, False)):
-        c = dataclasses.replace(cfg, learning_rate=start, total_env_steps=64 * 20 * 4 * 2, chunk_iterations=2)
+    # (first iteration's end for "up": once an iteration's KL, measured against the behaviour
+    # policy, passes 2 x desired it stays there for the iteration's remaining minibatches, so a
+    # rate that rose can fall to its floor by the end of the next iteration). The bounds
+    # configured are the ones used: equal bounds hold the rate, and a low cap stops its rise.
+    for start, bounds, moves in ((3e-2, (1e-5, 1e-1), "down"), (1e-6, (1e-7, 1e-2), "up"),
+                                 (1e-3, (1e-3, 1e-3), "held"), (1e-6, (1e-7, 2e-6), "capped")):
+        c = dataclasses.replace(cfg, learning_rate=start, lr_min=bounds[0], lr_max=bounds[1],
+                                total_env_steps=64 * 20 * 4 * 2, chunk_iterations=2)
         t = ppo.make_train(c, envs.make("probe-reach"))
         state, m = jax.jit(lambda s: t.run_chunk(s, 2))(t.init(jax.random.PRNGKey(0)))
-        end = float(m["train/learning_rate"][-1])
-        assert (end < start) if moves_down else (end > start), (start, end)
+        first, end = (float(x) for x in m["train/learning_rate"][jnp.array([0, -1])])
+        assert {"down": end < start, "up": first > start,
+                "held": first == pytest.approx(start, rel=1e-6) and end == pytest.approx(start, rel=1e-6),
+                "capped": end == pytest.approx(2e-6, rel=1e-6)}[moves], (start, bounds, first, end)
     with pytest.raises(ValueError, match="lr_schedule"):
         dataclasses.replace(cfg, lr_schedule="cosine")
+    with pytest.raises(ValueError, match="lr_min <= learning_rate <= lr_max"):
+        dataclasses.replace(cfg, learning_rate=1e-3, lr_max=5e-4)
 
 
 def test_the_adaptive_rate_stops_adapting_once_the_guard_stops_the_iteration():
