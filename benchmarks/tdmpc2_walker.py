@@ -71,7 +71,11 @@ def parse_args(argv=None):
     p.add_argument("--eval-every", type=int, default=10_000, help="agent steps between evals")
     p.add_argument("--eval-envs", type=int, default=8, help="episodes per evaluated mask")
     p.add_argument("--eval-failures", action="store_true",
-                   help="at the end, also evaluate under each single-sensor failure")
+                   help="at the end (all steps done, or stopped by --max-seconds), also evaluate "
+                        "under each single-sensor failure")
+    p.add_argument("--failures-reserve", type=float, default=90.0,
+                   help="with --eval-failures and --max-seconds: seconds of the budget kept for "
+                        "that sweep (its compile included; training stops this much earlier)")
     p.add_argument("--max-seconds", type=float, default=None)
     p.add_argument("--ckpt-dir", default=None)
     p.add_argument("--ckpt-every", type=float, default=300.0, help="seconds between checkpoints")
@@ -213,16 +217,17 @@ def main(argv=None):
         if steps >= next_eval or finished:
             run.eval_point()
             next_eval = (steps // args.eval_every + 1) * args.eval_every
-        out_of_time = bool(args.max_seconds) and time.time() - run.t_start > args.max_seconds
+        budget = args.max_seconds and args.max_seconds - (args.failures_reserve if args.eval_failures else 0)
+        out_of_time = bool(args.max_seconds) and time.time() - run.t_start > budget
         if run.ckpt is not None and (time.time() - last_ckpt > args.ckpt_every or out_of_time
                                      or finished):
             run.save()
             last_ckpt = time.time()
         if out_of_time:
-            print(f"stopping at the {args.max_seconds:.0f} s budget", flush=True)
+            print(f"stopping at the {budget:.0f} s budget", flush=True)
             break
 
-    if args.eval_failures and int(run.state.iteration) >= cfg.num_iterations:
+    if args.eval_failures:  # on the state reached, whether or not all steps were done
         run.eval_failures()
     rate = max(run.train_s, 1e-9)
     rec = run.record
