@@ -22,10 +22,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 # Run directories live in the repo's ignored runs/device/: they survive between calls for as long
 # as the machine stays warm (a call made right after the last one), so a run resumes there.
 RUNS=${RUNS:-$PWD/runs/device}
-# JAX_CACHE=1: XLA's persistent compilation cache in $RUNS/jax_cache (runs/device/jax_cache), so a run resumed on
-# the still-warm machine skips its compile (Cassie's first chunk took 236.9 s on an H200, most
-# of it compilation, 2026-12-20). Off by default: a cached compile would shorten the
-# "including compilation" times that the side-by-side figures report.
+# JAX_CACHE=1: XLA's persistent compilation cache in $RUNS/jax_cache, so a run resumed on the
+# still-warm machine skips XLA's compile, not its tracing (Cassie's first chunk, 10 iterations of
+# about 6 s each plus compilation, took 236.9 s on an H200, 2026-12-20). Off by default: a cached
+# compile would shorten the "including compilation" times that the side-by-side figures report.
 if [ -n "${JAX_CACHE:-}" ]; then
   export JAX_COMPILATION_CACHE_DIR=$RUNS/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
   mkdir -p "$JAX_COMPILATION_CACHE_DIR"; echo "compilation cache: $JAX_COMPILATION_CACHE_DIR ($(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1))"

@@ -195,6 +195,8 @@ def main(argv=None):
     updates0, steps0 = int(run.state.updates), run.steps()
     next_eval = (steps0 // args.eval_every + 1) * args.eval_every
     last_ckpt = time.time()
+    # training stops here; with --eval-failures the sweep's reserve is kept out of --max-seconds
+    budget = args.max_seconds and args.max_seconds - (args.failures_reserve if args.eval_failures else 0)
     while int(run.state.iteration) < cfg.num_iterations:
         t = time.time()
         run.state, m = run.chunk(run.state)
@@ -217,7 +219,6 @@ def main(argv=None):
         if steps >= next_eval or finished:
             run.eval_point()
             next_eval = (steps // args.eval_every + 1) * args.eval_every
-        budget = args.max_seconds and args.max_seconds - (args.failures_reserve if args.eval_failures else 0)
         out_of_time = bool(args.max_seconds) and time.time() - run.t_start > budget
         if run.ckpt is not None and (time.time() - last_ckpt > args.ckpt_every or out_of_time
                                      or finished):
