@@ -153,7 +153,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
 
     ``max_chunks`` / ``max_seconds`` stop after that many chunks / that much wall-clock time
     (the run stays resumable), as an interruption would. Under ``max_seconds`` a chunk is only
-    started when the last chunk's duration (and the last evaluation's) still fits, so the run
+    started when the last chunk's duration (its compile excluded; metrics ``time/chunk_s``,
+    ``time/compile_s``) and the last evaluation's still fit, so the run
     ends inside its budget rather than one chunk after it; a run stopped early whose last chunk
     was not evaluated is evaluated once more at the end (still inside the budget). Ctrl-C saves
     the last completed chunk before exiting. Metrics' ``time_s`` is wall-clock time of the run (compilation, evaluation
@@ -259,8 +260,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     steps_per_it = trainer.env_steps_per_iteration
     bar = _progress(total * steps_per_it, iteration * steps_per_it, progress)
     chunks_done = 0
-    chunk_s = eval_s = 0.0  # the latest chunk's and evaluation's wall-clock (compile excluded
-    evaluated_at = None     # after the first chunk); the iteration last evaluated
+    chunk_s = eval_s = 0.0  # the latest chunk's (its compile excluded) and evaluation's wall-clock
+    evaluated_at = None     # the iteration last evaluated
 
     def fits_another() -> bool:
         return max_seconds is None or fits_next_chunk(max_seconds - (time.time() - start),
@@ -269,12 +270,18 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     try:
         while iteration < total and (max_chunks is None or chunks_done < max_chunks) \
                 and fits_another() and not (stop is not None and stop.is_set()):
-            t_chunk = time.time()
             n = min(cfg.chunk_iterations, total - iteration)
+            compile_s = None
             if n not in chunk_fns:
+                # compiled ahead of its first call, so that its duration is kept out of the chunk's
+                # (the time budget plans with the chunk's own duration, not with the compile's)
+                t_compile = time.time()
                 chunk_fns[n] = jax.jit(jax.vmap(functools.partial(trainer.run_chunk, num_iterations=n)),
                                        donate_argnums=0,
-                                       out_shardings=None if shardings is None else (shardings, None))
+                                       out_shardings=None if shardings is None else (shardings, None)
+                                       ).lower(state).compile()
+                compile_s = time.time() - t_compile
+            t_chunk = time.time()
             new_state, metrics = chunk_fns[n](state)
             metrics = jax.device_get(metrics)
             if not all(np.isfinite(v).all() for k, v in metrics.items() if k.startswith("loss/")):
@@ -292,6 +299,9 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             chunks_done += 1
             last = iteration >= total
             chunk_s = time.time() - t_chunk
+            rows[-1]["time/chunk_s"] = chunk_s
+            if compile_s is not None:
+                rows[-1]["time/compile_s"] = compile_s
             if cfg.eval_envs and (last or (cfg.eval_every and chunks_done % cfg.eval_every == 0)):
                 rows[-1].update(evaluate(state, iteration))
                 eval_s, evaluated_at = rows[-1]["eval/seconds"], iteration

@@ -140,9 +140,14 @@ def preset(env_name: str, small: bool = False) -> Config:
         # rate (--lr-schedule adaptive --desired-kl 0.02) removed the KL spikes, which were large
         # actor steps, on two seeds (RESULTS.md, 2026-12-20); on an H200 the same rule, between
         # rsl_rl's bounds [1e-5, 1e-2], swung from bound to bound within iterations and learned
-        # too slowly (best 366.3 in 39.3M env steps, 2026-12-20), so the rate stays constant.
+        # too slowly (best 366.3 in 39.3M env steps, 2026-12-20). Capped at the constant rate's
+        # 1e-3 (floor 1e-4), the rate can only come down when the KL passes 0.04: on an H200 it
+        # learned as fast per env step as the constant rate (936.6 at 23.6M env steps, 911.7 at
+        # 31.5M) with no iteration's mean KL above 0.075 (2026-12-20), and on three CPU seeds it
+        # did as well or better, so it is the preset since then.
         cfg = Config(num_envs=8192, unroll_length=20, rollouts_per_iteration=2, num_minibatches=16,
-                     update_epochs=4, chunk_iterations=8, eval_every=3)
+                     update_epochs=4, chunk_iterations=8, eval_every=3, lr_schedule="adaptive",
+                     desired_kl=0.02, lr_min=1e-4, lr_max=1e-3)
     else:
         cfg = Config()
     if small:

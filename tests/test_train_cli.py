@@ -240,6 +240,23 @@ def test_a_run_stopped_between_evaluations_evaluates_its_final_state(tmp_path):
     assert ["eval/return" in r for r in rows] == [False, False, False, True, False, True]
 
 
+def test_a_chunks_duration_excludes_its_compile(tmp_path):
+    """The time budget plans with ``time/chunk_s``: the first chunk's compile is timed apart
+    (``time/compile_s``), or a run whose compile takes most of its budget stops after one chunk."""
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
+    assert train.main(args + ["--max-chunks", "2"]) == 0
+    rows = Rows(run)
+    assert ["time/chunk_s" in r for r in rows] == [False, True, False, True]
+    assert ["time/compile_s" in r for r in rows] == [False, True, False, False]
+    first, second = rows[1], rows[3]
+    assert first["time/compile_s"] > 0 and second["time/chunk_s"] > 0
+    # a chunk of 2 tiny iterations runs in well under its compile
+    assert first["time/chunk_s"] < 0.5 * first["time/compile_s"], first
+    # and the rows' wall-clock holds both
+    assert first["time_s"] >= first["time/compile_s"] + first["time/chunk_s"]
+
+
 def test_time_budget_starts_a_chunk_only_when_it_and_an_evaluation_fit():
     assert driver.fits_next_chunk(10.0, 0, 0.0, 0.0)        # the first chunk always starts
     assert not driver.fits_next_chunk(0.0, 0, 0.0, 0.0)     # unless no time is left
