@@ -415,6 +415,8 @@ def _write_summary(run_dir, rows, iteration, steps_per_it, elapsed_s) -> None:
         "iteration": iteration, "env_steps": iteration * steps_per_it, "elapsed_s": elapsed_s,
         "env_steps_per_s": iteration * steps_per_it / max(elapsed_s, 1e-9),
         "peak_bytes_in_use": stats.get("peak_bytes_in_use"), "device": str(jax.devices()[0]),
+        # XLA compiles of the training chunks, summed over the kept rows (resumed sessions too)
+        "compile_s": sum(r.get("time/compile_s", 0.0) for r in rows),
         "last_eval": evals[-1] if evals else None,
         "best_eval_return": max((r["eval/return"] for r in evals), default=None)})
 

@@ -255,6 +255,8 @@ def test_a_chunks_duration_excludes_its_compile(tmp_path):
     assert first["time/chunk_s"] < 0.5 * first["time/compile_s"], first
     # and the rows' wall-clock holds both
     assert first["time_s"] >= first["time/compile_s"] + first["time/chunk_s"]
+    summary = json.load(open(os.path.join(run, "summary.json")))
+    assert summary["compile_s"] == pytest.approx(first["time/compile_s"])
 
 
 def test_time_budget_starts_a_chunk_only_when_it_and_an_evaluation_fit():
