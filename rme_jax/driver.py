@@ -154,7 +154,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     ``max_chunks`` / ``max_seconds`` stop after that many chunks / that much wall-clock time
     (the run stays resumable), as an interruption would. Under ``max_seconds`` a chunk is only
     started when the last chunk's duration (its compile excluded; metrics ``time/chunk_s``,
-    ``time/compile_s``) and the last evaluation's still fit, so the run
+    ``time/compile_s``) and the last evaluation's still fit (with the last compile's time too when
+    the next chunk is of a new length, a shorter last chunk), so the run
     ends inside its budget rather than one chunk after it; a run stopped early whose last chunk
     was not evaluated is evaluated once more at the end (still inside the budget). Ctrl-C saves
     the last completed chunk before exiting. Metrics' ``time_s`` is wall-clock time of the run (compilation, evaluation
@@ -261,11 +262,15 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     bar = _progress(total * steps_per_it, iteration * steps_per_it, progress)
     chunks_done = 0
     chunk_s = eval_s = 0.0  # the latest chunk's (its compile excluded) and evaluation's wall-clock
+    last_compile_s = 0.0    # the latest chunk compile: what a chunk of a new length will cost too
     evaluated_at = None     # the iteration last evaluated
 
     def fits_another() -> bool:
+        # a last chunk shorter than the others is a new program: its compile is planned for
+        new_length = min(cfg.chunk_iterations, total - iteration) not in chunk_fns
+        compile_next = last_compile_s if new_length else 0.0
         return max_seconds is None or fits_next_chunk(max_seconds - (time.time() - start),
-                                                      chunks_done, chunk_s, eval_s)
+                                                      chunks_done, chunk_s, eval_s, compile_next)
 
     try:
         while iteration < total and (max_chunks is None or chunks_done < max_chunks) \
@@ -280,7 +285,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
                                        donate_argnums=0,
                                        out_shardings=None if shardings is None else (shardings, None)
                                        ).lower(state).compile()
-                compile_s = time.time() - t_compile
+                compile_s = last_compile_s = time.time() - t_compile
             t_chunk = time.time()
             new_state, metrics = chunk_fns[n](state)
             metrics = jax.device_get(metrics)
@@ -402,10 +407,12 @@ def _portable(state, transient: tuple[str, ...]) -> dict[str, Any]:
             if f.name not in transient}
 
 
-def fits_next_chunk(seconds_left: float, chunks_done: int, chunk_s: float, eval_s: float) -> bool:
+def fits_next_chunk(seconds_left: float, chunks_done: int, chunk_s: float, eval_s: float,
+                    compile_s: float = 0.0) -> bool:
     """Whether a time-budgeted run starts another chunk: some time must be left and, once a
-    chunk has run, enough for one more like it plus an evaluation like the last one."""
-    return seconds_left > 0 and (chunks_done == 0 or seconds_left >= chunk_s + eval_s)
+    chunk has run, enough for one more like it plus an evaluation like the last one, plus
+    ``compile_s`` when the next chunk's program is not compiled yet."""
+    return seconds_left > 0 and (chunks_done == 0 or seconds_left >= chunk_s + eval_s + compile_s)
 
 
 def _write_summary(run_dir, rows, iteration, steps_per_it, elapsed_s) -> None:

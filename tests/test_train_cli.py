@@ -264,6 +264,9 @@ def test_time_budget_starts_a_chunk_only_when_it_and_an_evaluation_fit():
     assert not driver.fits_next_chunk(0.0, 0, 0.0, 0.0)     # unless no time is left
     assert driver.fits_next_chunk(20.0, 3, 14.0, 6.0)       # 14 + 6 fit in 20
     assert not driver.fits_next_chunk(19.9, 3, 14.0, 6.0)
+    # a chunk of a new length compiles first: the last compile's time must fit as well
+    assert not driver.fits_next_chunk(20.0, 3, 14.0, 6.0, 0.5)
+    assert driver.fits_next_chunk(20.5, 3, 14.0, 6.0, 0.5)
     assert not driver.fits_next_chunk(-1.0, 3, 0.0, 0.0)
 
 
