@@ -61,8 +61,24 @@ def parse_entry(text: str) -> dict:
             entry["best"] = value == "1"
         else:
             raise SystemExit(f"unknown entry option {key!r} in {text!r}; valid: impute, data, "
-                             f"policy_seed, best")
+                             f"policy_seed, best (a label may not contain ',')")
     return entry
+
+
+def check_entry(entry: dict) -> None:
+    """What can be checked before any evaluation starts, so that a bad last entry does not
+    cost the evaluations before it: the run (and imputation data run) directories exist."""
+    for key in ("run", "data"):
+        path = entry[key]
+        if path is not None and not os.path.isfile(os.path.join(path, "config.json")):
+            raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {key} {path!r} is not a "
+                             f"run directory (no config.json)")
+    from rme_jax import driver
+
+    best_dir = os.path.join(entry["run"], driver.BEST_DIR)
+    if entry["best"] and not (os.path.isdir(best_dir) and os.listdir(best_dir)):
+        raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {entry['run']!r} has no best "
+                         f"export ({best_dir}); drop best=1 to use its latest checkpoint")
 
 
 def evaluate_entry(entry: dict, args, log=print) -> dict:
@@ -168,7 +184,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
-    results = [evaluate_entry(parse_entry(e), args, log) for e in args.entry]
+    entries = [parse_entry(e) for e in args.entry]  # every entry checked before the first runs
+    for entry in entries:
+        check_entry(entry)
+    results = [evaluate_entry(entry, args, log) for entry in entries]
 
     md = ["# Failure tables", "",
           f"{args.episodes} episodes x {args.seeds} evaluation seeds per failure; failures last the "

@@ -319,8 +319,29 @@ def test_failure_tables_script_on_a_tiny_run(probe_run, tmp_path):
     assert failure_tables.parse_entry(f"B={probe_run},best=1")["best"] is True
     with pytest.raises(SystemExit, match="best takes 0 or 1"):
         failure_tables.parse_entry(f"B={probe_run},best=yes")
-    with pytest.raises(fe.CheckpointError, match="no best export"):
+    with pytest.raises(SystemExit, match="no best export"):
         failure_tables.main(["--out", out, "--entry", f"B={probe_run},best=1"])
+    with pytest.raises(fe.CheckpointError, match="no best export"):  # the loader's own check
+        fe.load_run(probe_run, best=True)
+
+
+def test_failure_tables_checks_every_entry_before_evaluating_any(probe_run, tmp_path, monkeypatch):
+    from benchmarks import failure_tables
+
+    def must_not_run(*a, **k):
+        raise AssertionError("an entry was evaluated before the bad one was seen")
+
+    monkeypatch.setattr(failure_tables, "evaluate_entry", must_not_run)
+    out = str(tmp_path / "tables")
+    # a comma in a label splits it into an unknown option
+    with pytest.raises(SystemExit, match="unknown entry option '3 steps\\)'.*may not contain ','"):
+        failure_tables.main(["--out", out, "--entry", f"A={probe_run}",
+                             "--entry", f"B (MLP, 3 steps)={probe_run},impute=mlp:3"])
+    with pytest.raises(SystemExit, match="data .* is not a run directory"):
+        failure_tables.main(["--out", out, "--entry", f"A={probe_run}",
+                             "--entry", f"B={probe_run},impute=mlp:3,data={tmp_path}/nope"])
+    with pytest.raises(SystemExit, match="run .* is not a run directory"):
+        failure_tables.main(["--out", out, "--entry", f"A={probe_run}", "--entry", f"B={tmp_path}"])
 
 
 def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, loaded, tmp_path):
