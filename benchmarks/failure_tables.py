@@ -67,7 +67,8 @@ def parse_entry(text: str) -> dict:
 
 def check_entry(entry: dict) -> None:
     """What can be checked before any evaluation starts, so that a bad last entry does not
-    cost the evaluations before it: the run (and imputation data run) directories exist."""
+    cost the evaluations before it: the run (and imputation data run) directories exist, and
+    the run has a best export where ``best=1`` asks for it."""
     for key in ("run", "data"):
         path = entry[key]
         if path is not None and not os.path.isfile(os.path.join(path, "config.json")):
