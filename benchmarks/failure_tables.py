@@ -69,13 +69,14 @@ def check_entry(entry: dict) -> None:
     """What can be checked before any evaluation starts, so that a bad last entry does not
     cost the evaluations before it: the run (and imputation data run) directories exist, and
     the run has a best export where ``best=1`` asks for it."""
-    for key in ("run", "data"):
-        path = entry[key]
-        if path is not None and not os.path.isfile(os.path.join(path, "config.json")):
-            raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {key} {path!r} is not a "
-                             f"run directory (no config.json)")
     from rme_jax import driver
 
+    for key in ("run", "data"):
+        if entry[key] is not None:
+            try:
+                driver.load_spec(entry[key])  # the loader's own check of a run directory
+            except FileNotFoundError as e:
+                raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {key} {e}") from None
     best_dir = os.path.join(entry["run"], driver.BEST_DIR)
     if entry["best"] and not (os.path.isdir(best_dir) and os.listdir(best_dir)):
         raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {entry['run']!r} has no best "
