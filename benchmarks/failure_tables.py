@@ -15,13 +15,16 @@ trained once and cached in the run directory (``imputer_<arch>-h<H>[-data-<data 
 
 Writes to --out: failure_tables.md (every table), failure_tables.json, fig3_<env>.png (per
 method: min / max circles, mean square, no failure cross), fig8_<env>.png (imputation error
-versus steps after the failure, per imputation entry and sensor). Cassie entries also get the
+versus steps after the failure, per imputation entry and sensor), and entries/ (each entry's
+result, saved as soon as it is done: a call cut off midway keeps what it finished, and the same
+call with ``--resume`` reuses those and computes the rest). Cassie entries also get the
 commandability table (Table 1: none, each encoder, both shins, all four).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -38,6 +41,7 @@ from rme_jax import imputation as imp  # noqa: E402
 from rme_jax.runlog import write_json_atomic  # noqa: E402
 
 TABLE1_EXTRA = ("left_shin,right_shin", "all")  # Table 1 rows beyond none and each encoder
+ENTRIES_DIR = "entries"  # one saved result per evaluated entry, under --out
 
 
 def parse_entry(text: str) -> dict:
@@ -81,6 +85,50 @@ def check_entry(entry: dict) -> None:
     if entry["best"] and not (os.path.isdir(best_dir) and os.listdir(best_dir)):
         raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {entry['run']!r} has no best "
                          f"export ({best_dir}); drop best=1 to use its latest checkpoint")
+
+
+def checkpoint_step(run_dir: str, best: bool = False) -> int | None:
+    """The step ``fe.load_run(run_dir, best=best)`` would evaluate, read from the checkpoint
+    directories alone (no env built): the best export's, or the later of the agent export's and
+    the training checkpoint's. Only existing directories are opened (a Checkpointer creates one)."""
+    from rme_jax import driver
+
+    names = [driver.BEST_DIR] if best else [driver.AGENT_DIR, "checkpoints"]
+    steps = [s for n in names if os.path.isdir(os.path.join(run_dir, n))
+             for s in fe.Checkpointer(os.path.join(run_dir, n), max_to_keep=1).steps()]
+    return max(steps) if steps else None
+
+
+def entry_key(entry: dict, args) -> dict:
+    """What an entry's result depends on: the entry, the checkpoints it reads, the settings."""
+    return {"entry": {k: entry[k] for k in ("label", "run", "impute", "data", "policy_seed", "best")},
+            "run_step": checkpoint_step(entry["run"], entry["best"]),
+            "data_step": checkpoint_step(entry["data"]) if entry["data"] else None,
+            **{k: getattr(args, k) for k in ("episodes", "seeds", "seed", "episode_length",
+                                             "imputer_epochs", "imputer_episodes")}}
+
+
+def saved_entry_path(out: str, key: dict) -> str:
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return os.path.join(out, ENTRIES_DIR, f"{digest}.json")
+
+
+def evaluate_or_reuse(entry: dict, args, log=print) -> dict:
+    """Each entry's result is saved as soon as it is computed (``OUT/entries/``), so a table cut
+    off midway keeps the entries it finished; ``--resume`` reuses a saved result whose key (the
+    entry, its checkpoint steps, the settings) is the same, and recomputes any other."""
+    key = entry_key(entry, args)
+    path = saved_entry_path(args.out, key)
+    if args.resume and os.path.isfile(path):
+        with open(path) as f:
+            saved = json.load(f)
+        if saved.get("key") == key:
+            log(f"{saved['result']['label']}: reused {path}")
+            return saved["result"]
+    result = json.loads(json.dumps(evaluate_entry(entry, args, log), default=_np))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    write_json_atomic(path, {"key": key, "result": result})
+    return result
 
 
 def evaluate_entry(entry: dict, args, log=print) -> dict:
@@ -183,13 +231,16 @@ def main(argv=None) -> int:
     p.add_argument("--episode-length", type=int, default=None)
     p.add_argument("--imputer-epochs", type=int, default=200)
     p.add_argument("--imputer-episodes", type=int, default=200)
+    p.add_argument("--resume", action="store_true",
+                   help="reuse the results an earlier call with this --out saved for identical "
+                        "entries (same run, checkpoint step and settings); compute the rest")
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     entries = [parse_entry(e) for e in args.entry]  # every entry checked before the first runs
     for entry in entries:
         check_entry(entry)
-    results = [evaluate_entry(entry, args, log) for entry in entries]
+    results = [evaluate_or_reuse(entry, args, log) for entry in entries]
 
     md = ["# Failure tables", "",
           f"{args.episodes} episodes x {args.seeds} evaluation seeds per failure; failures last the "

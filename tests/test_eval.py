@@ -344,6 +344,40 @@ def test_failure_tables_checks_every_entry_before_evaluating_any(probe_run, tmp_
         failure_tables.main(["--out", out, "--entry", f"A={probe_run}", "--entry", f"B={tmp_path}"])
 
 
+def test_failure_tables_keeps_finished_entries_and_resumes(probe_run, loaded, tmp_path, monkeypatch):
+    from benchmarks import failure_tables
+
+    calls = []
+
+    def fake_evaluate(entry, args, log=print):  # the evaluation itself is tested above
+        calls.append(entry["label"])
+        if entry["label"] == "B" and calls.count("B") == 1:
+            raise KeyboardInterrupt  # the table is cut off during its second entry
+        v = {"A": 10.0, "B": 20.0}[entry["label"]] + args.episodes
+        return {"label": entry["label"], "run": entry["run"], "env": "probe-reach",
+                "checkpoint_step": failure_tables.checkpoint_step(entry["run"]),
+                "rows": [{"failure": "none", "return_mean": np.float32(v)}],
+                "summary": {"no_failure": v, "min": v, "max": v, "mean": v,
+                            "min_sensor": "x", "max_sensor": "x"}}
+
+    monkeypatch.setattr(failure_tables, "evaluate_entry", fake_evaluate)
+    out = str(tmp_path / "tables")
+    argv = ["--out", out, "--episodes", "4", "--entry", f"A={probe_run}", "--entry", f"B={probe_run}"]
+    with pytest.raises(KeyboardInterrupt):
+        failure_tables.main(argv)
+    assert calls == ["A", "B"] and len(os.listdir(os.path.join(out, "entries"))) == 1  # A kept
+    assert failure_tables.main(argv + ["--resume"]) == 0
+    assert calls == ["A", "B", "B"]  # A reused, B computed
+    saved = json.load(open(os.path.join(out, "failure_tables.json")))
+    assert [(r["label"], r["summary"]["mean"]) for r in saved] == [("A", 14.0), ("B", 24.0)]
+    # other settings are other results: recomputed, as is everything without --resume
+    argv[argv.index("--episodes") + 1] = "5"
+    assert failure_tables.main(argv + ["--resume"]) == 0 and calls[3:] == ["A", "B"]
+    assert failure_tables.main(argv) == 0 and calls[5:] == ["A", "B"]
+    # the key holds the step fe.load_run evaluates, read without loading the run
+    assert failure_tables.checkpoint_step(probe_run) == loaded[0].step
+
+
 def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, loaded, tmp_path):
     run, _, _ = loaded
     assert os.path.isdir(os.path.join(probe_run, driver.AGENT_DIR))
