@@ -120,8 +120,12 @@ def evaluate_or_reuse(entry: dict, args, log=print) -> dict:
     key = entry_key(entry, args)
     path = saved_entry_path(args.out, key)
     if args.resume and os.path.isfile(path):
-        with open(path) as f:
-            saved = json.load(f)
+        try:
+            with open(path) as f:
+                saved = json.load(f)
+        except (OSError, ValueError) as e:  # unreadable: computed again and rewritten
+            log(f"{path}: not reused ({e})")
+            saved = {}
         if saved.get("key") == key:
             log(f"{saved['result']['label']}: reused {path}")
             return saved["result"]

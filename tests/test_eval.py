@@ -370,6 +370,12 @@ def test_failure_tables_keeps_finished_entries_and_resumes(probe_run, loaded, tm
     assert calls == ["A", "B", "B"]  # A reused, B computed
     saved = json.load(open(os.path.join(out, "failure_tables.json")))
     assert [(r["label"], r["summary"]["mean"]) for r in saved] == [("A", 14.0), ("B", 24.0)]
+    # an unreadable saved result is computed again, not an error
+    for name in os.listdir(os.path.join(out, "entries")):
+        with open(os.path.join(out, "entries", name), "w") as f:
+            f.write("{not json")
+    assert failure_tables.main(argv + ["--resume"]) == 0 and calls[3:] == ["A", "B"]
+    del calls[3:]
     # other settings are other results: recomputed, as is everything without --resume
     argv[argv.index("--episodes") + 1] = "5"
     assert failure_tables.main(argv + ["--resume"]) == 0 and calls[3:] == ["A", "B"]
