@@ -87,23 +87,12 @@ def check_entry(entry: dict) -> None:
                          f"export ({best_dir}); drop best=1 to use its latest checkpoint")
 
 
-def checkpoint_step(run_dir: str, best: bool = False) -> int | None:
-    """The step ``fe.load_run(run_dir, best=best)`` would evaluate, read from the checkpoint
-    directories alone (no env built): the best export's, or the later of the agent export's and
-    the training checkpoint's. Only existing directories are opened (a Checkpointer creates one)."""
-    from rme_jax import driver
-
-    names = [driver.BEST_DIR] if best else [driver.AGENT_DIR, "checkpoints"]
-    steps = [s for n in names if os.path.isdir(os.path.join(run_dir, n))
-             for s in fe.Checkpointer(os.path.join(run_dir, n), max_to_keep=1).steps()]
-    return max(steps) if steps else None
-
-
 def entry_key(entry: dict, args) -> dict:
     """What an entry's result depends on: the entry, the checkpoints it reads, the settings."""
     return {"entry": {k: entry[k] for k in ("label", "run", "impute", "data", "policy_seed", "best")},
-            "run_step": checkpoint_step(entry["run"], entry["best"]),
-            "data_step": checkpoint_step(entry["data"]) if entry["data"] else None,
+            # the steps fe.load_run will restore, read without building the runs
+            "run_step": fe.checkpoint_step(entry["run"], best=entry["best"]),
+            "data_step": fe.checkpoint_step(entry["data"]) if entry["data"] else None,
             **{k: getattr(args, k) for k in ("episodes", "seeds", "seed", "episode_length",
                                              "imputer_epochs", "imputer_episodes")}}
 

@@ -65,6 +65,57 @@ class LoadedRun:
         return f"{self.spec.algo}-{enc}{drop}{impute}"
 
 
+def _open_existing(directory: str, max_to_keep: int = 3) -> Checkpointer | None:
+    """A Checkpointer creates its directory: open only one that exists."""
+    return Checkpointer(directory, max_to_keep=max_to_keep) if os.path.isdir(directory) else None
+
+
+def choose_checkpoint(run_dir: str, step: int | None = None,
+                      best: bool = False) -> tuple[Checkpointer, bool]:
+    """Which checkpoint ``load_run`` restores: (its Checkpointer, whether it is an agent export).
+
+    ``best``: the best export (``run_dir/best``). Otherwise the agent export (params and
+    normaliser only) when it holds ``step``, or for ``step=None`` when its latest step is not
+    older than the full training checkpoint's; else the training checkpoint. Opens no directory
+    that does not exist (nothing is created in the run); raises CheckpointError when there is
+    nothing to restore.
+    """
+    from rme_jax import driver
+
+    if best:
+        best_dir = os.path.join(run_dir, driver.BEST_DIR)
+        best_ckpt = _open_existing(best_dir, max_to_keep=1)
+        steps = best_ckpt.steps() if best_ckpt is not None else []
+        if not steps:
+            raise CheckpointError(f"run {run_dir} has no best export ({best_dir}): it was never "
+                                  f"evaluated, or predates best exports; evaluate its latest "
+                                  f"checkpoint instead")
+        if step is not None and step not in steps:
+            raise CheckpointError(f"the best export of {run_dir} is step {steps[-1]}, not {step}")
+        return best_ckpt, True
+    train_dir = os.path.join(run_dir, "checkpoints")
+    ckpt = _open_existing(train_dir)
+    export = _open_existing(os.path.join(run_dir, driver.AGENT_DIR), max_to_keep=1)
+    train_steps = ckpt.steps() if ckpt is not None else []
+    export_steps = export.steps() if export is not None else []
+    if export_steps and (step in export_steps if step is not None
+                         else not train_steps or export_steps[-1] >= train_steps[-1]):
+        return export, True
+    if not train_steps:
+        raise CheckpointError(f"no checkpoint in {train_dir}" + (
+            f" (its agent export holds steps {export_steps}, not {step})" if export_steps else ""))
+    return ckpt, False
+
+
+def checkpoint_step(run_dir: str, step: int | None = None, best: bool = False) -> int:
+    """The step ``load_run(run_dir, step, best=best)`` evaluates, read without building the run."""
+    ckpt, _ = choose_checkpoint(run_dir, step, best)
+    steps = ckpt.steps()
+    if step is not None and step not in steps:
+        raise CheckpointError(f"no checkpoint at step {step} in {ckpt.directory}; available: {steps}")
+    return step if step is not None else steps[-1]
+
+
 def load_run(run_dir: str | None = None, step: int | None = None, env: str | None = None,
              best: bool = False) -> LoadedRun:
     """Restore the agent params of a run (default: the latest run in runs/).
@@ -82,28 +133,7 @@ def load_run(run_dir: str | None = None, step: int | None = None, env: str | Non
     if env is not None and env != spec.env:
         raise CheckpointError(f"run {run_dir} was trained on {spec.env!r}, not {env!r}; "
                               f"evaluate it as {spec.env!r} or pick a run of {env!r}")
-    # The agent export (params + normaliser only) is preferred when it holds the wanted step;
-    # the full training checkpoint (with env state and optimiser) is the fallback.
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
-    export_dir = os.path.join(run_dir, driver.AGENT_DIR)
-    use_export = False
-    if best:
-        best_dir = os.path.join(run_dir, driver.BEST_DIR)
-        # (a Checkpointer creates its directory: only open one that exists)
-        best_ckpt = Checkpointer(best_dir, max_to_keep=1) if os.path.isdir(best_dir) else None
-        steps = best_ckpt.steps() if best_ckpt is not None else []
-        if not steps:
-            raise CheckpointError(f"run {run_dir} has no best export ({best_dir}): it was never "
-                                  f"evaluated, or predates best exports; evaluate its latest "
-                                  f"checkpoint instead")
-        if step is not None and step not in steps:
-            raise CheckpointError(f"the best export of {run_dir} is step {steps[-1]}, not {step}")
-        ckpt, use_export, export_dir = best_ckpt, True, None
-    if export_dir is not None and os.path.isdir(export_dir):
-        export = Checkpointer(export_dir, max_to_keep=1)
-        if export.steps() and (step is None and (not ckpt.steps() or export.latest_step()
-                                                 >= ckpt.latest_step()) or step in export.steps()):
-            ckpt, use_export = export, True
+    ckpt, use_export = choose_checkpoint(run_dir, step, best)
     meta = ckpt.read_meta(step)
     want = driver.checkpoint_meta(spec)
     for key in ("env", "algo", "num_seeds"):  # before building anything

@@ -355,7 +355,7 @@ def test_failure_tables_keeps_finished_entries_and_resumes(probe_run, loaded, tm
             raise KeyboardInterrupt  # the table is cut off during its second entry
         v = {"A": 10.0, "B": 20.0}[entry["label"]] + args.episodes
         return {"label": entry["label"], "run": entry["run"], "env": "probe-reach",
-                "checkpoint_step": failure_tables.checkpoint_step(entry["run"]),
+                "checkpoint_step": fe.checkpoint_step(entry["run"]),
                 "rows": [{"failure": "none", "return_mean": np.float32(v)}],
                 "summary": {"no_failure": v, "min": v, "max": v, "mean": v,
                             "min_sensor": "x", "max_sensor": "x"}}
@@ -380,8 +380,8 @@ def test_failure_tables_keeps_finished_entries_and_resumes(probe_run, loaded, tm
     argv[argv.index("--episodes") + 1] = "5"
     assert failure_tables.main(argv + ["--resume"]) == 0 and calls[3:] == ["A", "B"]
     assert failure_tables.main(argv) == 0 and calls[5:] == ["A", "B"]
-    # the key holds the step fe.load_run evaluates, read without loading the run
-    assert failure_tables.checkpoint_step(probe_run) == loaded[0].step
+    # the key holds the step fe.load_run evaluates (one helper chooses it for both)
+    assert fe.checkpoint_step(probe_run) == loaded[0].step
 
 
 def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, loaded, tmp_path):
@@ -401,3 +401,18 @@ def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, 
     assert alone.step == run.step
     for a, b in zip(jax.tree.leaves(run.params), jax.tree.leaves(alone.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the choice load_run makes, as fe.checkpoint_step reports it, without creating anything
+    for d, want_export in ((probe_run, True), (full_only, False), (export_only, True)):
+        ckpt, is_export = fe.choose_checkpoint(d)
+        assert is_export == want_export and fe.checkpoint_step(d) == run.step
+        assert os.path.isdir(os.path.join(d, "checkpoints")) == (d != export_only)
+        assert not os.path.exists(os.path.join(d, driver.AGENT_DIR)) or d != full_only
+    with pytest.raises(CheckpointError, match="no checkpoint at step 12345"):
+        fe.checkpoint_step(probe_run, step=12345)
+    bare = str(tmp_path / "bare")
+    shutil.copytree(probe_run, bare, ignore=shutil.ignore_patterns("checkpoints", driver.AGENT_DIR))
+    with pytest.raises(CheckpointError, match="no checkpoint in"):
+        fe.load_run(bare)
+    with pytest.raises(CheckpointError, match="no best export"):
+        fe.checkpoint_step(bare, best=True)
+    assert sorted(os.listdir(bare)) == sorted(set(os.listdir(probe_run)) - {"checkpoints", driver.AGENT_DIR})
