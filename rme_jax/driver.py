@@ -174,10 +174,8 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     initial = None  # --init-from: read (and refused) before anything is written to run_dir
     if not resume and spec.init_from is not None:
         initial = _initial_weights(spec, jax.eval_shape(jax.vmap(trainer.init), keys), transient, log)
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
-    export = Checkpointer(os.path.join(run_dir, AGENT_DIR), max_to_keep=1)
-    portable = Checkpointer(os.path.join(run_dir, PORTABLE_DIR), max_to_keep=1) if transient else None
-    best = Checkpointer(os.path.join(run_dir, BEST_DIR), max_to_keep=1)
+    stores = _Stores.open(run_dir, transient)
+    ckpt = stores.ckpt
     agent_params = jax.jit(jax.vmap(trainer.agent_params))
     metrics_log = MetricsLog(run_dir)
     if metrics_log.torn:
@@ -192,34 +190,13 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
                                              trainer.shard_axes)
     init = jax.jit(jax.vmap(trainer.init), out_shardings=shardings)
 
+    title = f"{spec.env} {spec.algo} {cfg.encoder.kind}"
+    steps_per_it = trainer.env_steps_per_iteration
     if resume:
-        like = jax.eval_shape(init, keys)
-        expect = {k: meta_base[k] for k in ("env", "algo", "num_seeds")}
-        if (ckpt.latest_step() is None and portable is not None
-                and portable.latest_step() is not None):
-            # only the portable export came along (a run copied from another machine): the
-            # training state without its transient part, which starts afresh
-            part, meta = portable.restore(_portable(like, transient), resume_step, expect=expect)
-            state = init(keys).replace(**part)
-            log(f"resumed from {portable.directory} (no full checkpoint here): "
-                f"the {', '.join(transient)} state starts afresh")
-        else:
-            state, meta = ckpt.restore(like, resume_step, expect=expect)
-        # Restored arrays are committed to a device; a fresh state is not. Re-place them as a
-        # fresh state is placed, so resuming runs the very same compiled program (and its cache).
-        state = _place(state, shardings)
-        prior = float(meta.get("elapsed_s", 0.0))
-        iteration = int(meta["iteration"])
-        aside = _set_aside_later(run_dir, iteration, (ckpt, export, portable, best), metrics_log)
-        if aside:
-            log(f"the saves and metric rows after iteration {iteration} were moved (not "
-                f"deleted) to {aside}")
-        metrics_log.truncate_after(iteration)
-        if aside:
-            metrics_log.restart_tensorboard(aside)
-            metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
-        log(f"resumed {run_dir} at iteration {iteration} ({iteration * trainer.env_steps_per_iteration:,} env steps)")
-    if not resume:
+        state, prior, iteration = _restore(stores, init, keys, resume_step, meta_base, shardings,
+                                           metrics_log, title, log)
+        log(f"resumed {run_dir} at iteration {iteration} ({iteration * steps_per_it:,} env steps)")
+    else:
         state = init(keys)
         if initial is not None:
             state = state.replace(**initial)
@@ -229,12 +206,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     elapsed = lambda: prior + time.time() - start  # noqa: E731
 
     def save(it, st):
-        meta = dict(meta_base, iteration=it, elapsed_s=elapsed())
-        ckpt.save(it, st, meta)
-        # the agent alone (policy params + normaliser), small enough to copy around for eval
-        export.save(it, agent_params(st), dict(meta, kind="agent"))
-        if portable is not None:
-            portable.save(it, _portable(st, transient), dict(meta, kind="portable"))
+        stores.save(it, st, agent_params(st), dict(meta_base, iteration=it, elapsed_s=elapsed()))
 
     evaluator = (_Evaluator(env, trainer, spec, state, background=shardings is None)
                  if cfg.eval_envs else None)
@@ -248,17 +220,16 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         out = evaluator(st, it)
         if out["eval/return"] > best_return:  # NaN never wins
             best_return = out["eval/return"]
-            best.save(it, agent_params(st), dict(meta_base, iteration=it, elapsed_s=elapsed(),
-                                                 kind="agent", eval_return=best_return))
+            stores.best.save(it, agent_params(st), dict(meta_base, iteration=it, elapsed_s=elapsed(),
+                                                        kind="agent", eval_return=best_return))
         out["eval/seconds"] = time.time() - t_eval
         return out
 
     def publish() -> None:  # summary, CSV and curve from the rows so far
         _write_summary(run_dir, metrics_log.rows, iteration, steps_per_it, elapsed())
-        metrics_log.refresh_views(f"{spec.env} {spec.algo} {cfg.encoder.kind}")
+        metrics_log.refresh_views(title)
     chunk_fns: dict[int, Any] = {}
     total = trainer.num_iterations
-    steps_per_it = trainer.env_steps_per_iteration
     bar = _progress(total * steps_per_it, iteration * steps_per_it, progress)
     chunks_done = 0
     chunk_s = eval_s = 0.0  # the latest chunk's (its compile excluded) and evaluation's wall-clock
@@ -281,23 +252,12 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
                 # compiled ahead of its first call, so that its duration is kept out of the chunk's
                 # (the time budget plans with the chunk's own duration, not with the compile's)
                 t_compile = time.time()
-                chunk_fns[n] = jax.jit(jax.vmap(functools.partial(trainer.run_chunk, num_iterations=n)),
-                                       donate_argnums=0,
-                                       out_shardings=None if shardings is None else (shardings, None)
-                                       ).lower(state).compile()
+                chunk_fns[n] = _compile_chunk(trainer, state, n, shardings)
                 compile_s = last_compile_s = time.time() - t_compile
             t_chunk = time.time()
             new_state, metrics = chunk_fns[n](state)
             metrics = jax.device_get(metrics)
-            if not all(np.isfinite(v).all() for k, v in metrics.items() if k.startswith("loss/")):
-                # the chunk's metrics go to diverged.jsonl (not metrics.jsonl: its state is dropped)
-                with open(os.path.join(run_dir, "diverged.jsonl"), "a") as f:
-                    for row in _rows(metrics, iteration, steps_per_it, elapsed()):
-                        f.write(json.dumps(row, allow_nan=True) + "\n")
-                raise TrainingDiverged(
-                    f"non-finite losses in iterations {iteration + 1}..{iteration + n}; the last good "
-                    f"checkpoint is kept in {ckpt.directory} (step {ckpt.latest_step()}); the "
-                    f"chunk's metrics are in diverged.jsonl")
+            _refuse_non_finite(metrics, run_dir, iteration, n, steps_per_it, elapsed(), ckpt)
             state = new_state
             rows = _rows(metrics, iteration, steps_per_it, elapsed())
             iteration += n
@@ -343,6 +303,86 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             bar.close()
         metrics_log.close()
     return state
+
+
+@dataclasses.dataclass(frozen=True)
+class _Stores:
+    """A run directory's checkpoint stores: the full training state (``checkpoints``), the agent
+    export, the portable state (trainers with transient state only) and the best export."""
+
+    ckpt: Checkpointer
+    export: Checkpointer
+    portable: Checkpointer | None
+    best: Checkpointer
+    transient: tuple[str, ...]
+
+    @classmethod
+    def open(cls, run_dir: str, transient: tuple[str, ...]) -> "_Stores":
+        portable = Checkpointer(os.path.join(run_dir, PORTABLE_DIR), max_to_keep=1) if transient else None
+        return cls(Checkpointer(os.path.join(run_dir, "checkpoints")),
+                   Checkpointer(os.path.join(run_dir, AGENT_DIR), max_to_keep=1), portable,
+                   Checkpointer(os.path.join(run_dir, BEST_DIR), max_to_keep=1), transient)
+
+    def save(self, it: int, state, agent_params, meta: dict[str, Any]) -> None:
+        self.ckpt.save(it, state, meta)
+        # the agent alone (policy params + normaliser), small enough to copy around for eval
+        self.export.save(it, agent_params, dict(meta, kind="agent"))
+        if self.portable is not None:
+            self.portable.save(it, _portable(state, self.transient), dict(meta, kind="portable"))
+
+
+def _restore(stores: _Stores, init, keys, resume_step, meta_base, shardings,
+             metrics_log: MetricsLog, title: str, log):
+    """The state to resume from -> (state, elapsed_s before this session, iteration). Saves and
+    metric rows past that iteration (``--resume-step``) are set aside."""
+    like = jax.eval_shape(init, keys)
+    expect = {k: meta_base[k] for k in ("env", "algo", "num_seeds")}
+    portable = stores.portable
+    if stores.ckpt.latest_step() is None and portable is not None and portable.latest_step() is not None:
+        # only the portable export came along (a run copied from another machine): the
+        # training state without its transient part, which starts afresh
+        part, meta = portable.restore(_portable(like, stores.transient), resume_step, expect=expect)
+        state = init(keys).replace(**part)
+        log(f"resumed from {portable.directory} (no full checkpoint here): "
+            f"the {', '.join(stores.transient)} state starts afresh")
+    else:
+        state, meta = stores.ckpt.restore(like, resume_step, expect=expect)
+    # Restored arrays are committed to a device; a fresh state is not. Re-place them as a
+    # fresh state is placed, so resuming runs the very same compiled program (and its cache).
+    state = _place(state, shardings)
+    iteration = int(meta["iteration"])
+    aside = _set_aside_later(os.path.dirname(stores.ckpt.directory), iteration,
+                             (stores.ckpt, stores.export, stores.portable, stores.best), metrics_log)
+    if aside:
+        log(f"the saves and metric rows after iteration {iteration} were moved (not "
+            f"deleted) to {aside}")
+    metrics_log.truncate_after(iteration)
+    if aside:
+        metrics_log.restart_tensorboard(aside)
+        metrics_log.refresh_views(title)
+    return state, float(meta.get("elapsed_s", 0.0)), iteration
+
+
+def _compile_chunk(trainer, state, n: int, shardings):
+    """``n`` iterations of every seed as one program, compiled before its first call (so that
+    the compile is kept out of the chunk's duration); the state argument is donated."""
+    return jax.jit(jax.vmap(functools.partial(trainer.run_chunk, num_iterations=n)), donate_argnums=0,
+                   out_shardings=None if shardings is None else (shardings, None)).lower(state).compile()
+
+
+def _refuse_non_finite(metrics, run_dir: str, iteration: int, n: int, steps_per_it: int,
+                       elapsed_s: float, ckpt: Checkpointer) -> None:
+    """TrainingDiverged if a chunk's losses are not all finite; its metrics then go to
+    diverged.jsonl (not metrics.jsonl: the chunk's state is dropped)."""
+    if all(np.isfinite(v).all() for k, v in metrics.items() if k.startswith("loss/")):
+        return
+    with open(os.path.join(run_dir, "diverged.jsonl"), "a") as f:
+        for row in _rows(metrics, iteration, steps_per_it, elapsed_s):
+            f.write(json.dumps(row, allow_nan=True) + "\n")
+    raise TrainingDiverged(
+        f"non-finite losses in iterations {iteration + 1}..{iteration + n}; the last good "
+        f"checkpoint is kept in {ckpt.directory} (step {ckpt.latest_step()}); the "
+        f"chunk's metrics are in diverged.jsonl")
 
 
 def _set_aside_later(run_dir: str, iteration: int, checkpointers, metrics_log: MetricsLog) -> str | None:
