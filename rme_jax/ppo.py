@@ -498,56 +498,8 @@ class PPOTrainer:
 
         if self.imputer is not None:
             imputer_tr, tr = tr, tr.replace(window=None)  # the PPO minibatches need no windows
-        num_seq = tr.reward.shape[0]
-        grad_fn = jax.grad(self._loss, has_aux=True)
-
-        guard = cfg.kl_guard > 0
-        keep = lambda c, a, b: jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)  # noqa: E731
-
-        def sgd_step(carry, mb_and_key):
-            params, opt_state, stopped, kept = carry
-            active = ~stopped  # no step was refused yet this iteration
-            mb, k = mb_and_key
-            grads, metrics = grad_fn(params, normalizer, mb, k)
-            metrics["grad_norm"] = optax.global_norm(grads)  # what the clip sees (before it)
-            for part in ("actor", "critic"):
-                metrics[f"grad_norm/{part}"] = optax.global_norm(grads[part])
-            if guard:
-                # the steps taken so far left the trust region on this minibatch: they stay, this
-                # and the remaining steps of the iteration are skipped. Before the first step the
-                # KL is 0 up to numerics, so every iteration takes at least one step: the state
-                # (params and Adam moments) always moves on, never repeating a refused step.
-                over = active & (kept > 0) & (metrics["loss/approx_kl"] > cfg.kl_guard)
-                stopped = stopped | over
-            if cfg.lr_schedule == "adaptive":  # once more on the refusing step, then no longer
-                opt_state = keep(active, adapt_learning_rate(opt_state, metrics["loss/approx_kl"],
-                                                             cfg.desired_kl, cfg.lr_min,
-                                                             cfg.lr_max), opt_state)
-            updates, new_opt = self.optimizer.update(grads, opt_state, params)
-            new_params = optax.apply_updates(params, updates)
-            if guard:
-                new_params, new_opt = keep(stopped, params, new_params), keep(stopped, opt_state, new_opt)
-                kept = kept + (~stopped)
-            return (new_params, new_opt, stopped, kept), metrics
-
-        def epoch(carry, k):
-            k_perm, k_drop = jax.random.split(k)
-            perm = jax.random.permutation(k_perm, num_seq)
-            shuffled = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]),
-                                    (tr, carry0, adv, targets))
-            return jax.lax.scan(sgd_step, carry, (shuffled, jax.random.split(k_drop, cfg.num_minibatches)))
-
-        sgd0 = (ts.params, ts.opt_state, jnp.array(False), jnp.array(0))
-        (params, opt_state, stopped, kept), losses = jax.lax.scan(
-            epoch, sgd0, jax.random.split(k_update, cfg.update_epochs))
-        guard_metrics = {}
-        if guard:
-            # where the iteration's update ended, on a minibatch-sized share of the sequences
-            share = jax.tree.map(lambda x: x[:num_seq // cfg.num_minibatches], (tr, carry0, adv, targets))
-            kl_end = self._loss(params, normalizer, share, jax.random.fold_in(k_update, 1))[1]["loss/approx_kl"]
-            guard_metrics = {"train/sgd_steps": kept.astype(jnp.float32),
-                             "train/kl_guard_stop": stopped.astype(jnp.float32),
-                             "train/kl_end": kl_end}
+        params, opt_state, losses, guard_metrics = self._update(ts.params, ts.opt_state, normalizer,
+                                                                (tr, carry0, adv, targets), k_update)
 
         imputer, imputer_opt = ts.imputer, ts.imputer_opt
         if self.imputer is not None:
@@ -589,6 +541,65 @@ class PPOTrainer:
         ts = TrainState(params=params, opt_state=opt_state, normalizer=normalizer, rollout=rs,
                         key=key, iteration=ts.iteration + 1, imputer=imputer, imputer_opt=imputer_opt)
         return ts, metrics
+
+    def _update(self, params, opt_state, normalizer, data, k_update):
+        """The SGD epochs of one iteration over ``data`` = (transitions [N, T, ...], initial
+        recurrent carries [N, ...], advantages [N, T], value targets [N, T]) in minibatches of
+        sequences; with ``kl_guard`` the iteration stops taking steps once the KL leaves the trust
+        region. -> (params, opt_state, per-step losses [E, M], guard metrics)."""
+        cfg = self.cfg
+        tr, carry0, adv, targets = data
+        num_seq = tr.reward.shape[0]
+        grad_fn = jax.grad(self._loss, has_aux=True)
+
+        guard = cfg.kl_guard > 0
+        keep = lambda c, a, b: jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)  # noqa: E731
+
+        def sgd_step(carry, mb_and_key):
+            params, opt_state, stopped, kept = carry
+            active = ~stopped  # no step was refused yet this iteration
+            mb, k = mb_and_key
+            grads, metrics = grad_fn(params, normalizer, mb, k)
+            metrics["grad_norm"] = optax.global_norm(grads)  # what the clip sees (before it)
+            for part in ("actor", "critic"):
+                metrics[f"grad_norm/{part}"] = optax.global_norm(grads[part])
+            if guard:
+                # the steps taken so far left the trust region on this minibatch: they stay, this
+                # and the remaining steps of the iteration are skipped. Before the first step the
+                # KL is 0 up to numerics, so every iteration takes at least one step: the state
+                # (params and Adam moments) always moves on, never repeating a refused step.
+                over = active & (kept > 0) & (metrics["loss/approx_kl"] > cfg.kl_guard)
+                stopped = stopped | over
+            if cfg.lr_schedule == "adaptive":  # once more on the refusing step, then no longer
+                opt_state = keep(active, adapt_learning_rate(opt_state, metrics["loss/approx_kl"],
+                                                             cfg.desired_kl, cfg.lr_min,
+                                                             cfg.lr_max), opt_state)
+            updates, new_opt = self.optimizer.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+            if guard:
+                new_params, new_opt = keep(stopped, params, new_params), keep(stopped, opt_state, new_opt)
+                kept = kept + (~stopped)
+            return (new_params, new_opt, stopped, kept), metrics
+
+        def epoch(carry, k):
+            k_perm, k_drop = jax.random.split(k)
+            perm = jax.random.permutation(k_perm, num_seq)
+            shuffled = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]),
+                                    (tr, carry0, adv, targets))
+            return jax.lax.scan(sgd_step, carry, (shuffled, jax.random.split(k_drop, cfg.num_minibatches)))
+
+        sgd0 = (params, opt_state, jnp.array(False), jnp.array(0))
+        (params, opt_state, stopped, kept), losses = jax.lax.scan(
+            epoch, sgd0, jax.random.split(k_update, cfg.update_epochs))
+        guard_metrics = {}
+        if guard:
+            # where the iteration's update ended, on a minibatch-sized share of the sequences
+            share = jax.tree.map(lambda x: x[:num_seq // cfg.num_minibatches], data)
+            kl_end = self._loss(params, normalizer, share, jax.random.fold_in(k_update, 1))[1]["loss/approx_kl"]
+            guard_metrics = {"train/sgd_steps": kept.astype(jnp.float32),
+                             "train/kl_guard_stop": stopped.astype(jnp.float32),
+                             "train/kl_end": kl_end}
+        return params, opt_state, losses, guard_metrics
 
     def _update_imputer(self, net, opt_state, normalizer, tr: Transition, key):
         """One epoch of Adam over this iteration's steps: predict each step's true observation
