@@ -105,20 +105,8 @@ def _main(args, gl_note) -> int:
     print(f"run {run.run_dir} ({run.spec.env}, {run.label}), {'best' if args.best else 'checkpoint'} "
           f"step {run.step}", file=sys.stderr)
 
-    agent, wrap, impute_info, imputer = None, None, None, None
-    if args.impute == "learned":
-        given = {k: v for k, v in (("arch", args.imputer_arch), ("history", args.imputer_history))
-                 if v is not None}
-        cfg = imp.ImputerConfig(**given, epochs=args.imputer_epochs)
-        data_run = fe.load_run(args.imputer_data, env=run.spec.env) if args.imputer_data else None
-        imputer, imputer_params, info = fe.learned_imputer(
-            run, cfg, args.imputer, data_run, args.imputer_episodes, args.seed,
-            log=lambda m: print(m, file=sys.stderr), requested=tuple(given))
-        agent = imp.ImputingAgent(run.agent, imputer)
-        wrap = lambda p: {"policy": p, "imputer": imputer_params}  # noqa: E731
-        impute_info = {"arch": imputer.cfg.arch, "history": imputer.cfg.history,
-                       "learning_rate": info["fit"]["learning_rate"], "test_loss": info["fit"]["test_loss"],
-                       "data_run": info["meta"].get("data_run")}
+    agent, wrap, impute_info, imputer, imputer_params = (
+        _learned_imputer(args, run) if args.impute == "learned" else (None,) * 5)
 
     result = fe.evaluate_failures(run, failures, settings, agent, wrap)
     result.update(run=run.run_dir, env=run.spec.env, checkpoint_step=run.step,
@@ -147,6 +135,31 @@ def _main(args, gl_note) -> int:
     paths = fe.write_report(result, args.out_dir or run.run_dir, tag)
     if "previous" in paths:
         print(f"an earlier eval with tag {tag!r} was moved to {paths.pop('previous')}", file=sys.stderr)
+    _print_result(result, paths)
+    if args.video:
+        _video(run, failures, settings, agent, wrap, args, gl_note)
+    return 0
+
+
+def _learned_imputer(args, run):
+    """--impute learned: the imputer (fitted, or read from --imputer) and the agent that uses it
+    -> (agent, params wrap, report info, imputer, imputer params)."""
+    given = {k: v for k, v in (("arch", args.imputer_arch), ("history", args.imputer_history))
+             if v is not None}
+    cfg = imp.ImputerConfig(**given, epochs=args.imputer_epochs)
+    data_run = fe.load_run(args.imputer_data, env=run.spec.env) if args.imputer_data else None
+    imputer, imputer_params, info = fe.learned_imputer(
+        run, cfg, args.imputer, data_run, args.imputer_episodes, args.seed,
+        log=lambda m: print(m, file=sys.stderr), requested=tuple(given))
+    agent = imp.ImputingAgent(run.agent, imputer)
+    wrap = lambda p: {"policy": p, "imputer": imputer_params}  # noqa: E731
+    impute_info = {"arch": imputer.cfg.arch, "history": imputer.cfg.history,
+                   "learning_rate": info["fit"]["learning_rate"], "test_loss": info["fit"]["test_loss"],
+                   "data_run": info["meta"].get("data_run")}
+    return agent, wrap, impute_info, imputer, imputer_params
+
+
+def _print_result(result: dict, paths: dict) -> None:
     print(markdown_table(result["rows"], fe.ROW_COLS, fe.ROW_HEADERS))
     s = result["summary"]
     if "min" in s:
@@ -159,9 +172,6 @@ def _main(args, gl_note) -> int:
         print(f"commandability: {result['commandability_note']}")
     t = result["timing"]
     print(f"compile {t['compile_s']:.1f} s, run {t['run_s']:.2f} s; wrote {', '.join(paths.values())}")
-    if args.video:
-        _video(run, failures, settings, agent, wrap, args, gl_note)
-    return 0
 
 
 # --- video -------------------------------------------------------------------------------------
