@@ -184,8 +184,8 @@ def _stop_on_sigterm(stop: threading.Event):
 
     def handler(signum, frame):
         stop.set()
-        print(f"\nSIGTERM: stopping after the chunk in flight (it is saved); a second SIGTERM "
-              f"kills at once", file=sys.stderr)
+        print("\nSIGTERM: stopping after the chunk in flight (it is saved); a second SIGTERM "
+              "kills at once", file=sys.stderr)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     previous = signal.signal(signal.SIGTERM, handler)

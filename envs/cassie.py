@@ -53,7 +53,6 @@ import os
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from brax.envs.base import State
 from mujoco import mjx

@@ -1,7 +1,8 @@
 """Evaluating a trained run under sensor failure: what eval.py and the benchmark tables share.
 
-* :func:`load_run`: a run directory -> env, trainer and the agent params of every trained seed,
-  restored with checks (another env, algorithm or network -> CheckpointError).
+* :func:`load_run` (rme_jax.run_loading): a run directory -> env, trainer and the agent params
+  of every trained seed, restored with checks (another env, algorithm or network ->
+  CheckpointError).
 * :func:`parse_failures`: '--fail' specs ('none', a sensor, 'a,b', 'all', 'each', several
   joined by ';') -> named masks; unknown names raise UnknownNameError listing the valid ones.
 * :func:`evaluate_failures`: the whole request as one compiled sweep (rme_jax.evaluation),
@@ -10,14 +11,13 @@
 * :func:`commandability`: Cassie's Table-1 tests through ``envs.cassie_eval`` when present.
 * :func:`learned_imputer`: load, or train and cache, a learned imputer for the imputation
   baseline (rme_jax.imputation).
-* :func:`write_report`: eval_<tag>.json / .md / .png.
+* :func:`write_report` (rme_jax.reports): eval_<tag>.json / .md / .png.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import os
 import time
 from typing import Any
@@ -29,141 +29,12 @@ import numpy as np
 from rme_jax import evaluation
 from rme_jax import imputation as imp
 from rme_jax import masks as masks_lib
-from rme_jax.checkpoint import CheckpointError, Checkpointer
-from rme_jax.runlog import latest_run_dir, write_json_atomic
-
-
-# --- loading a run -----------------------------------------------------------------------------
-@dataclasses.dataclass
-class LoadedRun:
-    run_dir: str
-    spec: Any  # driver.RunSpec
-    env: Any
-    trainer: Any
-    params: Any  # agent params stacked over the run's trained seeds [P, ...]
-    step: int  # checkpoint step (training iteration)
-
-    @property
-    def agent(self):
-        return self.trainer.agent
-
-    @property
-    def num_policies(self) -> int:
-        return int(jax.tree.leaves(self.params)[0].shape[0])
-
-    def policy(self, index: int = 0):
-        if not 0 <= index < self.num_policies:
-            raise ValueError(f"policy seed {index} out of range: the run trained {self.num_policies}")
-        return jax.tree.map(lambda x: x[index], self.params)
-
-    @property
-    def label(self) -> str:
-        cfg = self.spec.algo_config
-        enc = getattr(getattr(cfg, "encoder", None), "kind", "?")
-        drop = "" if getattr(cfg, "dropout", True) else " w/o dropout"
-        impute = f" + in-loop imputer {cfg.impute}" if getattr(cfg, "impute", "") else ""
-        return f"{self.spec.algo}-{enc}{drop}{impute}"
-
-
-def _open_existing(directory: str, max_to_keep: int = 3) -> Checkpointer | None:
-    """A Checkpointer creates its directory: open only one that exists."""
-    return Checkpointer(directory, max_to_keep=max_to_keep) if os.path.isdir(directory) else None
-
-
-def choose_checkpoint(run_dir: str, step: int | None = None,
-                      best: bool = False) -> tuple[Checkpointer, bool]:
-    """Which checkpoint ``load_run`` restores: (its Checkpointer, whether it is an agent export).
-
-    ``best``: the best export (``run_dir/best``). Otherwise the agent export (params and
-    normaliser only) when it holds ``step``, or for ``step=None`` when its latest step is not
-    older than the full training checkpoint's; else the training checkpoint. Opens no directory
-    that does not exist (nothing is created in the run); raises CheckpointError when there is
-    nothing to restore.
-    """
-    from rme_jax import driver
-
-    if best:
-        best_dir = os.path.join(run_dir, driver.BEST_DIR)
-        best_ckpt = _open_existing(best_dir, max_to_keep=1)
-        steps = best_ckpt.steps() if best_ckpt is not None else []
-        if not steps:
-            raise CheckpointError(f"run {run_dir} has no best export ({best_dir}): it was never "
-                                  f"evaluated, or predates best exports; evaluate its latest "
-                                  f"checkpoint instead")
-        if step is not None and step not in steps:
-            raise CheckpointError(f"the best export of {run_dir} is step {steps[-1]}, not {step}")
-        return best_ckpt, True
-    train_dir = os.path.join(run_dir, "checkpoints")
-    ckpt = _open_existing(train_dir)
-    export = _open_existing(os.path.join(run_dir, driver.AGENT_DIR), max_to_keep=1)
-    train_steps = ckpt.steps() if ckpt is not None else []
-    export_steps = export.steps() if export is not None else []
-    if export_steps and (step in export_steps if step is not None
-                         else not train_steps or export_steps[-1] >= train_steps[-1]):
-        return export, True
-    if not train_steps:
-        raise CheckpointError(f"no checkpoint in {train_dir}" + (
-            f" (its agent export holds steps {export_steps}, not {step})" if export_steps else ""))
-    return ckpt, False
-
-
-def checkpoint_step(run_dir: str, step: int | None = None, best: bool = False) -> int:
-    """The step ``load_run(run_dir, step, best=best)`` evaluates, read without building the run."""
-    ckpt, _ = choose_checkpoint(run_dir, step, best)
-    steps = ckpt.steps()
-    if step is not None and step not in steps:
-        raise CheckpointError(f"no checkpoint at step {step} in {ckpt.directory}; available: {steps}")
-    return step if step is not None else steps[-1]
-
-
-def load_run(run_dir: str | None = None, step: int | None = None, env: str | None = None,
-             best: bool = False) -> LoadedRun:
-    """Restore the agent params of a run (default: the latest run in runs/).
-
-    ``best``: the export of the run's best no-failure evaluation (``run_dir/best``) instead of
-    the latest one (``step`` must then be None or that export's step).
-
-    Raises CheckpointError if ``env`` is given and differs from the run's, or the checkpoint was
-    made by another env, algorithm or network than the run's config.json describes.
-    """
-    from rme_jax import driver  # driver imports this package's evaluation module
-
-    run_dir = run_dir or latest_run_dir()
-    spec = driver.load_spec(run_dir)
-    if env is not None and env != spec.env:
-        raise CheckpointError(f"run {run_dir} was trained on {spec.env!r}, not {env!r}; "
-                              f"evaluate it as {spec.env!r} or pick a run of {env!r}")
-    ckpt, use_export = choose_checkpoint(run_dir, step, best)
-    meta = ckpt.read_meta(step)
-    want = driver.checkpoint_meta(spec)
-    for key in ("env", "algo", "num_seeds"):  # before building anything
-        if meta.get(key) != want[key]:
-            raise CheckpointError(f"checkpoint {ckpt.directory}/{meta.get('step')} was made with "
-                                  f"{key}={meta.get(key)!r}, but {run_dir}/config.json has "
-                                  f"{key}={want[key]!r}")
-    _check_network(run_dir, meta.get("network", {}), want["network"])
-    env_obj, trainer = driver.build(spec)
-    keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
-    like = jax.eval_shape(jax.vmap(trainer.init), keys)
-    expect = {k: want[k] for k in ("env", "algo", "num_seeds")}
-    if use_export:
-        like = jax.eval_shape(jax.vmap(trainer.agent_params), like)
-        params, meta = ckpt.restore(like, step, expect=expect)
-    else:
-        state, meta = ckpt.restore(like, step, expect=expect)
-        params = jax.jit(jax.vmap(trainer.agent_params))(state)
-    return LoadedRun(run_dir, spec, env_obj, trainer, params, int(meta["step"]))
-
-
-def _check_network(run_dir, saved: dict, current: dict) -> None:
-    """Fields both records have must agree (JSON turns tuples into lists, so compare as JSON)."""
-    norm = lambda v: json.loads(json.dumps(v))  # noqa: E731
-    diff = {k: (saved[k], current[k]) for k in set(saved) & set(current)
-            if norm(saved[k]) != norm(current[k])}
-    if diff:
-        lines = [f"  {k}: checkpoint {a!r}, config.json {b!r}" for k, (a, b) in sorted(diff.items())]
-        raise CheckpointError(f"the checkpoints of {run_dir} were made by another network than "
-                              f"its config.json describes:\n" + "\n".join(lines[:8]))
+from rme_jax.checkpoint import CheckpointError
+# loading and reports live in their own modules; their public names are this module's too
+from rme_jax.reports import (ROW_COLS, ROW_HEADERS, commandability_table,  # noqa: F401
+                             markdown_report, plot_failures, write_report)
+from rme_jax.run_loading import (LoadedRun, checkpoint_step, choose_checkpoint,  # noqa: F401
+                                 load_run)
 
 
 # --- the request -------------------------------------------------------------------------------
@@ -424,133 +295,3 @@ def imputation_curves(run: LoadedRun, imputer, imputer_params, failures, setting
     masks = jnp.asarray(np.stack([m for _, m in named]))
     out = jax.device_get(jax.jit(jax.vmap(curve, (None, 0, None)))(params, masks, settings.keys()[0]))
     return {n: {k: np.asarray(v[i]).tolist() for k, v in out.items()} for i, (n, _) in enumerate(named)}
-
-
-# --- reports -----------------------------------------------------------------------------------
-ROW_COLS = ["failure", "return_mean", "return_std", "seed_std", "fall_rate", "length_mean", "relative"]
-ROW_HEADERS = ["failure", "return (mean)", "std (episodes)", "std (seeds)", "fall rate",
-               "length", "of no failure"]
-
-
-def write_report(result: dict[str, Any], out_dir: str, tag: str) -> dict[str, str]:
-    """eval_<tag>.json, .md and .png in ``out_dir`` -> {'json', 'md', 'png'} paths."""
-    os.makedirs(out_dir, exist_ok=True)
-    base = os.path.join(out_dir, f"eval_{tag}")
-    paths = {"json": base + ".json", "md": base + ".md", "png": base + ".png"}
-    moved = _keep_previous_report(out_dir, f"eval_{tag}")
-    data = {k: v for k, v in result.items() if k != "arrays"}
-    data["returns"] = np.asarray(result["arrays"]["return"]).tolist()
-    write_json_atomic(paths["json"], data)
-    def write_md(path):
-        with open(path, "w") as f:
-            f.write(markdown_report(result))
-
-    _write_atomic(paths["md"], write_md)
-    _write_atomic(paths["png"], lambda path: plot_failures(result["rows"], path, result.get("title", "")))
-    if result.get("imputation_curves"):
-        paths["imputation_png"] = base + "_imputation.png"
-        _write_atomic(paths["imputation_png"], lambda path: imp.plot_error_curves(
-            {n: c["mse"] for n, c in result["imputation_curves"].items()}, path, result.get("title", "")))
-    if moved:
-        paths["previous"] = moved
-    return paths
-
-
-REPORT_SUFFIXES = (".json", ".md", ".png", "_imputation.png")
-
-
-def _keep_previous_report(out_dir: str, name: str) -> str | None:
-    """An earlier report of the same tag is moved, whole, to eval_history/<name>-<its time>/
-    (never overwritten: its settings may differ). -> that directory, or None."""
-    old = [name + s for s in REPORT_SUFFIXES if os.path.exists(os.path.join(out_dir, name + s))]
-    if not old:
-        return None
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(os.path.getmtime(os.path.join(out_dir, old[0]))))
-    dest = os.path.join(out_dir, "eval_history", f"{name}-{stamp}")
-    while os.path.exists(dest):
-        dest += "+"
-    os.makedirs(dest)
-    for f in old:
-        os.replace(os.path.join(out_dir, f), os.path.join(dest, f))
-    return dest
-
-
-def _write_atomic(path: str, write) -> None:
-    """``write(tmp_path)`` then rename onto ``path``: a crash leaves no half-written file."""
-    root, ext = os.path.splitext(path)
-    tmp = f"{root}.tmp{ext}"  # keeps the extension (matplotlib picks the format from it)
-    write(tmp)
-    os.replace(tmp, path)
-
-
-def markdown_report(result: dict[str, Any]) -> str:
-    s = result["summary"]
-    lines = [f"# Failure evaluation: {result.get('title', '')}", ""]
-    for k in ("run", "checkpoint_step", "settings", "impute"):
-        if result.get(k) is not None:
-            lines.append(f"- {k}: `{json.dumps(result[k]) if isinstance(result[k], dict) else result[k]}`")
-    lines += [f"- note: {n}" for n in result.get("notes", [])]
-    t = result["timing"]
-    lines += [f"- compile {t['compile_s']:.1f} s, run {t['run_s']:.2f} s", "",
-              evaluation.markdown_table(result["rows"], ROW_COLS, ROW_HEADERS), ""]
-    if "min" in s:
-        lines.append(f"Single failures: min {s['min']:.4g} ({s['min_sensor']}), max {s['max']:.4g} "
-                     f"({s['max_sensor']}), mean {s['mean']:.4g}"
-                     + (f"; mean / no failure = {s['retention']:.1%}" if "retention" in s else ""))
-    if result.get("commandability"):
-        lines += ["", "## Commandability (Table 1)", "", commandability_table(result["commandability"])]
-    if result.get("commandability_note") not in (None, "ok"):  # why tests were skipped
-        lines += ["", f"Commandability: {result['commandability_note']}"]
-    return "\n".join(lines) + "\n"
-
-
-def commandability_table(res: dict[str, Any], label: str = "") -> str:
-    """Markdown: failure | <test> (s) ... with mean ± std over successful trials, or ✗ for none."""
-    tests = list(res)
-    names = list(next(iter(res.values())))
-    rows = []
-    for n in names:
-        row = {"failure": n}
-        for test in tests:
-            c = res[test][n]
-            if c["time_mean"] is None:
-                row[test] = "✗"
-            else:
-                row[test] = f"{c['time_mean']:.2f} ± {c['time_std']:.2f}"
-                if c["success_rate"] < 1:
-                    row[test] += f" ({c['success_rate']:.0%} ok)"
-        rows.append(row)
-    heads = ["failure"] + [f"{label}{t} (s)" for t in tests]
-    return evaluation.markdown_table(rows, ["failure"] + tests, heads)
-
-
-def plot_failures(rows, path: str, title: str = "") -> None:
-    """Bar plot of mean return per failure (error bars: std over episodes), fall rates on top."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = [r["failure"] for r in rows]
-    mean = np.array([r["return_mean"] for r in rows])
-    std = np.array([r["return_std"] for r in rows])
-    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(rows) + 2), 4))
-    colors = ["tab:gray" if n == "none" else "tab:blue" for n in names]
-    ax.bar(np.arange(len(rows)), mean, yerr=std, color=colors, capsize=3)
-    if "none" in names:
-        ref = mean[names.index("none")]
-        ax.axhline(ref, color="k", lw=0.8, ls="--", label="no failure")
-        ax.axhline(0.9 * ref, color="tab:red", lw=0.8, ls=":", label="90% of no failure")
-        ax.legend(fontsize=8, loc="lower right")
-    for i, r in enumerate(rows):
-        if r["fall_rate"] > 0:
-            ax.annotate(f"{r['fall_rate']:.0%} fell", (i, mean[i] + std[i]), ha="center",
-                        va="bottom", fontsize=7)
-    ax.set_xticks(np.arange(len(rows)), names, rotation=30, ha="right")
-    ax.set_ylabel("episode return")
-    ax.set_title(title, fontsize=9)
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-

@@ -25,7 +25,6 @@ import dataclasses
 import functools
 from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
@@ -353,7 +352,7 @@ class PPOTrainer:
 
     # --- init --------------------------------------------------------------------------------
     def init(self, key: jax.Array) -> TrainState:
-        cfg, n = self.cfg, self.cfg.num_envs
+        n = self.cfg.num_envs
         key, k_env, k_mask, k_actor, k_critic = jax.random.split(key, 5)
         env_state = self._reset(jax.random.split(k_env, n))
         mask = self._draw_masks(k_mask, n)

@@ -16,7 +16,7 @@ import eval as eval_cli
 import envs
 from rme_jax import driver, evaluation, ppo, runlog
 from rme_jax import failure_eval as fe
-from rme_jax.checkpoint import CheckpointError
+from rme_jax.checkpoint import CheckpointError, Checkpointer
 from rme_jax.encoder import EncoderConfig
 from rme_jax.masks import failure_mask, single_failure_masks
 from rme_jax.sensors import UnknownNameError
@@ -387,7 +387,7 @@ def test_failure_tables_keeps_finished_entries_and_resumes(probe_run, loaded, tm
 def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, loaded, tmp_path):
     run, _, _ = loaded
     assert os.path.isdir(os.path.join(probe_run, driver.AGENT_DIR))
-    assert fe.Checkpointer(os.path.join(probe_run, driver.AGENT_DIR)).steps() == [run.step]
+    assert Checkpointer(os.path.join(probe_run, driver.AGENT_DIR)).steps() == [run.step]
     # the same params through the full training checkpoint (export hidden)
     full_only = str(tmp_path / "full_only")
     shutil.copytree(probe_run, full_only, ignore=shutil.ignore_patterns(driver.AGENT_DIR))
