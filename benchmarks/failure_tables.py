@@ -3,7 +3,8 @@
 
 Each ``--entry`` is one method on one task: ``LABEL=RUN_DIR`` plus optional ``,key=value``
 options: ``impute=ARCH:H`` (the learned-imputation baseline on that run's policy, e.g.
-``impute=mlp:10``, ``impute=lstm:10``), ``data=RUN_DIR`` (whose policy collects the imputer's
+``impute=mlp:10``, ``impute=lstm:10``), ``lr=1e-4`` (that imputer's learning-rate candidates,
+``/``-separated, instead of the paper's 1e-5/5e-5/1e-4), ``data=RUN_DIR`` (whose policy collects the imputer's
 data; the paper uses the RME run's), ``policy_seed=all`` (pool every trained seed), ``best=1``
 (the run's best-evaluated policy, ``RUN_DIR/best``, instead of its latest). Imputers are
 trained once and cached in the run directory (``imputer_<arch>-h<H>[-data-<data run>]/``).
@@ -48,7 +49,7 @@ def parse_entry(text: str) -> dict:
     head, *opts = text.split(",")
     label, path = head.split("=", 1) if "=" in head else (None, head)
     entry = {"label": label, "run": path.strip(), "impute": None, "data": None, "policy_seed": 0,
-             "best": False}
+             "best": False, "lr": None}
     for opt in opts:
         key, _, value = opt.partition("=")
         key, value = key.strip(), value.strip()
@@ -57,6 +58,12 @@ def parse_entry(text: str) -> dict:
             imp.parse_imputer(value)
         elif key == "data":
             entry["data"] = value
+        elif key == "lr":
+            try:
+                entry["lr"] = tuple(float(v) for v in value.split("/"))
+            except ValueError:
+                raise SystemExit(f"lr takes learning rates separated by '/', not {value!r}, "
+                                 f"in {text!r}") from None
         elif key == "policy_seed":
             entry["policy_seed"] = None if value == "all" else int(value)
         elif key == "best":
@@ -64,8 +71,10 @@ def parse_entry(text: str) -> dict:
                 raise SystemExit(f"best takes 0 or 1, not {value!r}, in {text!r}")
             entry["best"] = value == "1"
         else:
-            raise SystemExit(f"unknown entry option {key!r} in {text!r}; valid: impute, data, "
+            raise SystemExit(f"unknown entry option {key!r} in {text!r}; valid: impute, data, lr, "
                              f"policy_seed, best (a label may not contain ',')")
+    if entry["lr"] is not None and entry["impute"] is None:
+        raise SystemExit(f"lr applies to a learned imputer: give impute=ARCH:H too, in {text!r}")
     return entry
 
 
@@ -89,7 +98,10 @@ def check_entry(entry: dict) -> None:
 
 def entry_key(entry: dict, args) -> dict:
     """What an entry's result depends on: the entry, the checkpoints it reads, the settings."""
-    return {"entry": {k: entry[k] for k in ("label", "run", "impute", "data", "policy_seed", "best")},
+    fields = ("label", "run", "impute", "data", "policy_seed", "best")
+    # lr only when given: the keys of results saved before the option existed stay valid
+    fields += ("lr",) if entry.get("lr") is not None else ()
+    return {"entry": {k: entry[k] for k in fields},
             # the steps fe.load_run will restore, read without building the runs
             "run_step": fe.checkpoint_step(entry["run"], best=entry["best"]),
             "data_step": fe.checkpoint_step(entry["data"]) if entry["data"] else None,
@@ -134,7 +146,8 @@ def evaluate_entry(entry: dict, args, log=print) -> dict:
     agent = wrap = imputer = params = None
     label = entry["label"] or run.label
     if entry["impute"]:
-        cfg = imp.parse_imputer(entry["impute"], epochs=args.imputer_epochs)
+        lrs = {"learning_rates": entry["lr"]} if entry.get("lr") is not None else {}
+        cfg = imp.parse_imputer(entry["impute"], epochs=args.imputer_epochs, **lrs)
         data_run = fe.load_run(entry["data"], env=run.spec.env) if entry["data"] else None
         imputer, params, _ = fe.learned_imputer(run, cfg, None, data_run, args.imputer_episodes,
                                                 args.seed, log=log)

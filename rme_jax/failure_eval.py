@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import os
 import time
 from typing import Any
@@ -243,9 +244,12 @@ def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = N
     if os.path.isfile(os.path.join(path, "imputer.json")):
         loaded = imp.load_imputer(path, run.env.layout, run.spec.env)
         have_cfg, meta = loaded[2]["config"], loaded[2]["meta"]
-        check = tuple(requested) + (("arch", "history", "epochs") if default_path else ())
+        check = tuple(requested) + (("arch", "history", "epochs", "learning_rates")
+                                    if default_path else ())
+        # (JSON turns tuples into lists: compare as JSON)
+        as_json = lambda v: json.loads(json.dumps(v))  # noqa: E731
         diffs = [f"{k}: asked {getattr(cfg, k)!r}, it has {have_cfg.get(k)!r}"
-                 for k in dict.fromkeys(check) if have_cfg.get(k) != getattr(cfg, k)]
+                 for k in dict.fromkeys(check) if as_json(have_cfg.get(k)) != as_json(getattr(cfg, k))]
         if default_path:  # a cache: it must be the imputer these settings would train
             diffs += [f"{k}: asked {v!r}, it has {meta.get(k)!r}" for k, v in want_meta.items()
                       if meta.get(k) != v]

@@ -79,7 +79,11 @@ class ImputerConfig:
 
     @property
     def name(self) -> str:
-        return f"{self.arch}-h{self.history}"
+        """'mlp-h10'; a learning-rate grid other than the default is named too ('-lr0.0001')."""
+        default = ImputerConfig.__dataclass_fields__["learning_rates"].default
+        lrs = "" if tuple(self.learning_rates) == tuple(default) else \
+            "-lr" + "_".join(f"{lr:g}" for lr in self.learning_rates)
+        return f"{self.arch}-h{self.history}{lrs}"
 
 
 # --- the network -------------------------------------------------------------------------------

@@ -325,6 +325,32 @@ def test_failure_tables_script_on_a_tiny_run(probe_run, tmp_path):
         fe.load_run(probe_run, best=True)
 
 
+
+def test_failure_tables_lr_option_trains_its_own_imputer(probe_run, tmp_path):
+    from benchmarks import failure_tables
+    from rme_jax import imputation as imp
+
+    assert failure_tables.parse_entry(f"B={probe_run},impute=mlp:3,lr=1e-4/5e-5")["lr"] == (1e-4, 5e-5)
+    with pytest.raises(SystemExit, match="separated by '/'"):
+        failure_tables.parse_entry(f"B={probe_run},impute=mlp:3,lr=fast")
+    with pytest.raises(SystemExit, match="lr applies to a learned imputer"):
+        failure_tables.parse_entry(f"B={probe_run},lr=1e-4")
+    run = str(tmp_path / "run")  # a copy: caches are written into the run directory
+    shutil.copytree(probe_run, run, ignore=shutil.ignore_patterns("imputer_*"))
+    assert failure_tables.main(["--out", str(tmp_path / "tables"), "--episodes", "2", "--seeds", "1",
+                                "--entry", f"LR={run},impute=mlp:3,lr=1e-4",
+                                "--imputer-epochs", "2", "--imputer-episodes", "10"]) == 0
+    cache = os.path.join(run, "imputer_mlp-h3-lr0.0001")  # not the default grid's cache name
+    saved = json.load(open(os.path.join(cache, "imputer.json")))
+    assert saved["config"]["learning_rates"] == [1e-4] and list(saved["fit"]["val_loss"]) == ["0.0001"]
+    # a cache found under the default grid's name but trained on another grid is refused
+    shutil.copytree(cache, os.path.join(run, "imputer_mlp-h3"))
+    loaded = fe.load_run(run)
+    with pytest.raises(imp.ImputerError, match="learning_rates: asked"):
+        fe.learned_imputer(loaded, imp.parse_imputer("mlp:3", epochs=2), None, None, 10, 0,
+                           log=lambda m: None)
+
+
 def test_failure_tables_checks_every_entry_before_evaluating_any(probe_run, tmp_path, monkeypatch):
     from benchmarks import failure_tables
 
