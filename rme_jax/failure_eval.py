@@ -270,7 +270,7 @@ def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = N
     data = jax.device_get(jax.jit(collect)(data_run.policy(0), k_data))
     imputer = imp.Imputer(run.env.layout, cfg)
     log(f"imputer: training {cfg.name}, learning rates {cfg.learning_rates}, {cfg.epochs} epochs")
-    fit = imp.fit_imputer(imputer, data, k_fit, seed=seed)
+    fit = imp.fit_imputer(imputer, data, k_fit, seed=seed, log=log)
     imp.save_imputer(path, imputer, fit, {"env": run.spec.env, "data_run": data_run.run_dir,
                                           **want_meta})
     log(f"imputer: lr {fit.learning_rate:g} (validation {fit.val_loss}), test loss "

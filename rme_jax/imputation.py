@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import time
 from typing import Any
 
 import flax.linen as nn
@@ -258,7 +259,7 @@ class ImputerFit:
 
 
 def fit_imputer(imputer: Imputer, data: Rollouts, key, mask_set=None, seed: int = 0,
-                chunk: int = 1024) -> ImputerFit:
+                chunk: int = 1024, log=None, epochs_per_call: int = 10) -> ImputerFit:
     """Train one imputer per candidate learning rate (one vmapped program), pick by validation.
 
     Args:
@@ -266,6 +267,9 @@ def fit_imputer(imputer: Imputer, data: Rollouts, key, mask_set=None, seed: int 
       key: PRNG key (initialisation, per-sample masks, minibatches; shared by every candidate,
         so they differ only in the learning rate). mask_set: optional [M, K] masks to draw
         training failures from (default: ``cfg.train_masks``). seed: the episode split.
+      log: optional ``log(str)``, told the best validation loss so far after every
+        ``epochs_per_call`` epochs (each such block is one compiled call; the block size changes
+        the result only by float rounding: 2e-7 on the parameters in a 5-epoch check).
     """
     cfg, layout = imputer.cfg, imputer.layout
     obs = jnp.asarray(data.obs, jnp.float32)
@@ -279,10 +283,23 @@ def fit_imputer(imputer: Imputer, data: Rollouts, key, mask_set=None, seed: int 
     val = _padded(val_idx, np.asarray(sample_masks(k_val, len(val_idx))), chunk)
     test = _padded(test_idx, np.asarray(sample_masks(k_test, len(test_idx))), chunk)
     net0 = imputer.init(k_init, stats["mean"], stats["std"])["net"]
-    train_one = _candidate_trainer(imputer, stats, sample_masks, len(train_idx), chunk)
-    train_all = jax.jit(jax.vmap(train_one, in_axes=(0, None, None, None, None, None)))
-    best, best_loss, tl, vl = jax.device_get(train_all(
-        jnp.asarray(cfg.learning_rates, jnp.float32), net0, obs, jnp.asarray(train_idx), val, k_train))
+    init_one, epochs_one = _candidate_trainer(imputer, stats, sample_masks, len(train_idx), chunk)
+    lrs = jnp.asarray(cfg.learning_rates, jnp.float32)
+    carry = jax.jit(jax.vmap(init_one, in_axes=(0, None)))(lrs, net0)
+    run_epochs = jax.jit(jax.vmap(epochs_one, in_axes=(0, 0, None, None, None, None)))
+    epoch_keys = jax.random.split(k_train, cfg.epochs)  # epoch e's key, whatever the blocks
+    curves, t0 = [], time.time()
+    for start in range(0, cfg.epochs, epochs_per_call):
+        carry, curve = run_epochs(lrs, carry, obs, jnp.asarray(train_idx), val,
+                                  epoch_keys[start:start + epochs_per_call])
+        curves.append(jax.device_get(curve))
+        if log is not None:
+            done = min(start + epochs_per_call, cfg.epochs)
+            best_val = ", ".join(f"{v:.4g}" for v in np.asarray(jax.device_get(carry[3])))
+            log(f"imputer {cfg.name}: epoch {done}/{cfg.epochs}, best validation loss per lr "
+                f"[{best_val}] ({time.time() - t0:.0f} s)")
+    _, _, best, best_loss = jax.device_get(carry)
+    tl, vl = (np.concatenate([c[i] for c in curves], axis=1) for i in (0, 1))
     chosen = int(np.argmin(best_loss))
     net = jax.tree.map(lambda x: x[chosen], best)
     params = dict(stats, net=net)
@@ -297,16 +314,20 @@ def fit_imputer(imputer: Imputer, data: Rollouts, key, mask_set=None, seed: int 
 
 
 def _candidate_trainer(imputer: Imputer, stats, sample_masks, num_train: int, chunk: int):
-    """``train_one(lr, net0, obs, train_idx, val, key) -> (best net, best validation loss,
-    train loss [epochs], validation loss [epochs])``: Adam for ``cfg.epochs`` epochs, keeping
-    the epoch of lowest validation loss."""
+    """-> (``init_one(lr, net0) -> carry``, ``epochs_one(lr, carry, obs, train_idx, val, keys)
+    -> (carry, (train loss [len(keys)], validation loss [len(keys)]))``): Adam, one epoch per
+    key, keeping the epoch of lowest validation loss. carry = (net, Adam state, best net, best
+    validation loss)."""
     cfg = imputer.cfg
     batch = int(min(cfg.batch_size, num_train))
     steps = num_train // batch
     value_and_grad = jax.value_and_grad(
         lambda net, w, t, m: _ratio(imputation_loss(imputer, net, stats, w, t, m)))
 
-    def train_one(lr, net0, obs, train_idx, val, key):
+    def init_one(lr, net0):
+        return (net0, optax.adam(lr).init(net0), net0, jnp.asarray(jnp.inf))
+
+    def epochs_one(lr, carry, obs, train_idx, val, keys):
         opt = optax.adam(lr)
 
         def sgd(carry, x):
@@ -327,11 +348,9 @@ def _candidate_trainer(imputer: Imputer, stats, sample_masks, num_train: int, ch
             best = jax.tree.map(lambda a, b: jnp.where(v < best_loss, a, b), net, best)
             return (net, opt_state, best, jnp.minimum(v, best_loss)), (losses.mean(), v)
 
-        init = (net0, opt.init(net0), net0, jnp.asarray(jnp.inf))
-        (_, _, best, best_loss), (tl, vl) = jax.lax.scan(epoch, init, jax.random.split(key, cfg.epochs))
-        return best, best_loss, tl, vl
+        return jax.lax.scan(epoch, carry, keys)
 
-    return train_one
+    return init_one, epochs_one
 
 
 def _ratio(sq_and_count):

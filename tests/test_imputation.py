@@ -85,6 +85,15 @@ def test_learning_rate_is_chosen_by_validation_loss(probe_data):
     assert fit.learning_rate == 3e-3  # 3 short epochs: the largest step size gets furthest
     assert fit.curves["val"].shape == (4, 3)
     np.testing.assert_allclose(fit.curves["val"].min(1), list(val.values()), rtol=1e-6)  # best epoch kept
+    # the epochs in blocks of compiled calls, each reported: the same fit up to float rounding
+    lines = []
+    blocks = imp.fit_imputer(imp.Imputer(env.layout, cfg), data, jax.random.PRNGKey(2),
+                             log=lines.append, epochs_per_call=2)
+    assert cfg.name == "mlp-h2-lr1e-05_5e-05_0.0001_0.003"  # a grid other than the paper's is named
+    assert [ln.split(",")[0] for ln in lines] == [f"imputer {cfg.name}: epoch {e}/3" for e in (2, 3)]
+    np.testing.assert_allclose(blocks.curves["val"], fit.curves["val"], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(blocks.params), jax.tree.leaves(fit.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_imputing_agent_fills_only_failed_entries_and_hides_the_failure(probe_data, tmp_path):
