@@ -53,7 +53,7 @@ class Checkpointer:
         self._manager.wait_until_finished()
 
     def read_meta(self, step: int | None = None) -> dict[str, Any]:
-        step = self._pick(step)
+        step = self.resolve_step(step)
         try:
             out = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         except Exception as e:  # orbax raises many types for damaged files
@@ -67,7 +67,7 @@ class Checkpointer:
         ``expect`` maps meta keys (e.g. 'env', 'algo', 'network') to required values; any
         difference, or a different tree signature, raises CheckpointError saying what differs.
         """
-        step = self._pick(step)
+        step = self.resolve_step(step)
         meta = self.read_meta(step)
         for key, want in (expect or {}).items():
             have = meta.get(key)
@@ -96,7 +96,8 @@ class Checkpointer:
     def _path(self, step: int) -> str:
         return os.path.join(self.directory, str(step))
 
-    def _pick(self, step: int | None) -> int:
+    def resolve_step(self, step: int | None) -> int:
+        """``step`` if this directory holds it (None: the latest), else CheckpointError."""
         steps = self.steps()
         if not steps:
             raise CheckpointError(f"no checkpoint in {self.directory}")

@@ -295,10 +295,10 @@ def fit_imputer(imputer: Imputer, data: Rollouts, key, mask_set=None, seed: int 
         curves.append(jax.device_get(curve))
         if log is not None:
             done = min(start + epochs_per_call, cfg.epochs)
-            best_val = ", ".join(f"{v:.4g}" for v in np.asarray(jax.device_get(carry[3])))
+            best_val = ", ".join(f"{v:.4g}" for v in np.asarray(jax.device_get(carry.best_loss)))
             log(f"imputer {cfg.name}: epoch {done}/{cfg.epochs}, best validation loss per lr "
                 f"[{best_val}] ({time.time() - t0:.0f} s)")
-    _, _, best, best_loss = jax.device_get(carry)
+    best, best_loss = jax.device_get((carry.best, carry.best_loss))
     tl, vl = (np.concatenate([c[i] for c in curves], axis=1) for i in (0, 1))
     chosen = int(np.argmin(best_loss))
     net = jax.tree.map(lambda x: x[chosen], best)
@@ -313,11 +313,20 @@ def fit_imputer(imputer: Imputer, data: Rollouts, key, mask_set=None, seed: int 
         num_samples={"train": len(train_idx), "val": len(val_idx), "test": len(test_idx)})
 
 
+@struct.dataclass
+class _FitCarry:
+    """One learning-rate candidate's fit between epochs."""
+
+    net: Any
+    opt_state: Any
+    best: Any  # the net of the lowest validation loss so far
+    best_loss: jax.Array
+
+
 def _candidate_trainer(imputer: Imputer, stats, sample_masks, num_train: int, chunk: int):
     """-> (``init_one(lr, net0) -> carry``, ``epochs_one(lr, carry, obs, train_idx, val, keys)
     -> (carry, (train loss [len(keys)], validation loss [len(keys)]))``): Adam, one epoch per
-    key, keeping the epoch of lowest validation loss. carry = (net, Adam state, best net, best
-    validation loss)."""
+    key, keeping the epoch of lowest validation loss (the carry: :class:`_FitCarry`)."""
     cfg = imputer.cfg
     batch = int(min(cfg.batch_size, num_train))
     steps = num_train // batch
@@ -325,7 +334,8 @@ def _candidate_trainer(imputer: Imputer, stats, sample_masks, num_train: int, ch
         lambda net, w, t, m: _ratio(imputation_loss(imputer, net, stats, w, t, m)))
 
     def init_one(lr, net0):
-        return (net0, optax.adam(lr).init(net0), net0, jnp.asarray(jnp.inf))
+        return _FitCarry(net=net0, opt_state=optax.adam(lr).init(net0), best=net0,
+                         best_loss=jnp.asarray(jnp.inf))
 
     def epochs_one(lr, carry, obs, train_idx, val, keys):
         opt = optax.adam(lr)
@@ -339,14 +349,15 @@ def _candidate_trainer(imputer: Imputer, stats, sample_masks, num_train: int, ch
             return (optax.apply_updates(net, updates), opt_state), loss
 
         def epoch(carry, k):
-            net, opt_state, best, best_loss = carry
             k_perm, k_steps = jax.random.split(k)
             order = jax.random.permutation(k_perm, num_train)[:steps * batch]
             xs = (train_idx[order].reshape(steps, batch, 2), jax.random.split(k_steps, steps))
-            (net, opt_state), losses = jax.lax.scan(sgd, (net, opt_state), xs)
+            (net, opt_state), losses = jax.lax.scan(sgd, (carry.net, carry.opt_state), xs)
             v = _dataset_loss(imputer, net, stats, obs, *val, chunk)
-            best = jax.tree.map(lambda a, b: jnp.where(v < best_loss, a, b), net, best)
-            return (net, opt_state, best, jnp.minimum(v, best_loss)), (losses.mean(), v)
+            better = v < carry.best_loss
+            best = jax.tree.map(lambda a, b: jnp.where(better, a, b), net, carry.best)
+            return _FitCarry(net=net, opt_state=opt_state, best=best,
+                             best_loss=jnp.minimum(v, carry.best_loss)), (losses.mean(), v)
 
         return jax.lax.scan(epoch, carry, keys)
 

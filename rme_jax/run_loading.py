@@ -90,10 +90,7 @@ def choose_checkpoint(run_dir: str, step: int | None = None,
 def checkpoint_step(run_dir: str, step: int | None = None, best: bool = False) -> int:
     """The step ``load_run(run_dir, step, best=best)`` evaluates, read without building the run."""
     ckpt, _ = choose_checkpoint(run_dir, step, best)
-    steps = ckpt.steps()
-    if step is not None and step not in steps:
-        raise CheckpointError(f"no checkpoint at step {step} in {ckpt.directory}; available: {steps}")
-    return step if step is not None else steps[-1]
+    return ckpt.resolve_step(step)
 
 
 def load_run(run_dir: str | None = None, step: int | None = None, env: str | None = None,
