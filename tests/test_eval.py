@@ -442,3 +442,43 @@ def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, 
     with pytest.raises(CheckpointError, match="no best export"):
         fe.checkpoint_step(bare, best=True)
     assert sorted(os.listdir(bare)) == sorted(set(os.listdir(probe_run)) - {"checkpoints", driver.AGENT_DIR})
+
+
+def test_seed_table_joins_seeds_with_hand_worked_mean_and_std(tmp_path):
+    from benchmarks import seed_table
+
+    def entry(label, run, none, torso, leg):
+        per = {"none": none, "torso": torso, "leg": leg}
+        mean = (torso + leg) / 2
+        worst = min(("torso", torso), ("leg", leg), key=lambda t: t[1])
+        return {"label": label, "run": run, "env": "walker-walk",
+                "summary": {"no_failure": none, "per_failure": per, "mean": mean, "min": worst[1],
+                            "min_sensor": worst[0], "retention": mean / none}}
+
+    a, b = str(tmp_path / "a.json"), str(tmp_path / "b.json")
+    json.dump([entry("M", "r0", 100.0, 20.0, 80.0)], open(a, "w"))
+    json.dump([entry("M (seed 1)", "r1", 200.0, 150.0, 50.0), entry("other", "x", 1.0, 1.0, 1.0)], open(b, "w"))
+    out = str(tmp_path / "t")
+    assert seed_table.main(["--out", out, "--method", "M", f"{a}:M", f"{b}:M (seed 1)"]) == 0
+    (row,) = json.load(open(out + ".json"))
+    # seed means 50 and 100: mean 75, std (ddof 1) sqrt(((50-75)^2 + (100-75)^2) / 1) = 35.355
+    assert row["seeds"] == 2 and row["mean"] == pytest.approx(75.0)
+    assert row["mean_std"] == pytest.approx(35.3553, abs=1e-3)
+    assert row["no_failure"] == pytest.approx(150.0) and row["min"] == pytest.approx(35.0)  # (20 + 50) / 2
+    assert row["retention"] == pytest.approx(0.5)  # 50/100 and 100/200
+    assert row["per_failure"] == {"leg": pytest.approx(65.0), "none": pytest.approx(150.0), "torso": pytest.approx(85.0)}
+    md = open(out + ".md").read()
+    assert "75.0 ± 35.4" in md and "torso, leg" in md and "50.0 / 100.0" in md
+    with pytest.raises(SystemExit, match="no entry labelled"):
+        seed_table.main(["--out", out, "--method", "M", f"{a}:nope"])
+    with pytest.raises(SystemExit, match="no such file"):
+        seed_table.main(["--out", out, "--method", "M", f"{tmp_path}/missing.json:M"])
+    with pytest.raises(SystemExit, match="FILE.json:ENTRY_LABEL"):
+        seed_table.main(["--out", out, "--method", "M", "nocolon"])
+    with pytest.raises(SystemExit, match="expected LABEL"):
+        seed_table.main(["--out", out, "--method", "M"])
+    bad = entry("M", "r2", 1.0, 1.0, 1.0)
+    del bad["summary"]["per_failure"]["leg"]
+    json.dump([bad], open(b, "w"))
+    with pytest.raises(SystemExit, match="different envs or failures"):
+        seed_table.main(["--out", out, "--method", "M", f"{a}:M", f"{b}:M"])
