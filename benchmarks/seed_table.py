@@ -52,6 +52,8 @@ def load_entry(path: str, entry: str) -> dict:
     found = [r for r in results if r["label"] == entry]
     if not found:
         raise SystemExit(f"{path}: no entry labelled {entry!r}; it has {[r['label'] for r in results]}")
+    if len(found) > 1:
+        raise SystemExit(f"{path}: {len(found)} entries are labelled {entry!r}; which seed is meant is unclear")
     return found[0]
 
 

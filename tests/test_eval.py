@@ -477,6 +477,9 @@ def test_seed_table_joins_seeds_with_hand_worked_mean_and_std(tmp_path):
         seed_table.main(["--out", out, "--method", "M", "nocolon"])
     with pytest.raises(SystemExit, match="expected LABEL"):
         seed_table.main(["--out", out, "--method", "M"])
+    json.dump([entry("M", "r0", 1.0, 1.0, 1.0), entry("M", "r9", 2.0, 2.0, 2.0)], open(b, "w"))
+    with pytest.raises(SystemExit, match="2 entries are labelled 'M'"):
+        seed_table.main(["--out", out, "--method", "M", f"{a}:M", f"{b}:M"])
     bad = entry("M", "r2", 1.0, 1.0, 1.0)
     del bad["summary"]["per_failure"]["leg"]
     json.dump([bad], open(b, "w"))
