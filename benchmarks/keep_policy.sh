@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # keep_policy.sh RUN_DIR NAME: copy what evaluation reads from a trained run (config.json,
-# summary.json, metrics.jsonl, agent/, best/) to benchmarks/policies/NAME, to be kept in git.
+# summary.json, metrics.jsonl, agent/, best/, and the imputers failure_tables.py fitted beside it,
+# imputer_*/) to benchmarks/policies/NAME, to be kept in git.
 # Run directories live in the ignored runs/, which does not outlive a checkout (the Cassie run
 # and the capped-rate walker run of 2026-12-20 were lost that way); a kept copy is 0.3-3.6 MB and
 # `python eval.py --run benchmarks/policies/NAME` and failure_tables.py read it as a run.
@@ -27,8 +28,8 @@ case "$name" in
     fi ;;
 esac
 mkdir -p "$dst"
-for f in config.json summary.json metrics.jsonl agent best; do
-  [ -e "$src/$f" ] && cp -r "$src/$f" "$dst/"
+for f in config.json summary.json metrics.jsonl agent best "$src"/imputer_*; do
+  f=$(basename "$f"); [ -e "$src/$f" ] && cp -r "$src/$f" "$dst/"
 done
 du -sh "$dst"
 case "$name" in

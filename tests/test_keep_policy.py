@@ -42,6 +42,8 @@ def repo(tmp_path):
     (run / "config.json").write_text('{"env": "walker-walk"}')
     (run / "agent" / "7" / "state").write_bytes(bytes(range(256)) * 3)
     (run / "checkpoints" / "big").write_bytes(b"0" * 100)
+    (run / "imputer_mlp-h10-data-a").mkdir()
+    (run / "imputer_mlp-h10-data-a" / "params.msgpack").write_bytes(b"imp")
     return r
 
 
@@ -51,13 +53,15 @@ def test_cpu_policy_round_trips_through_the_branch_and_leaves_main_alone(repo):
     assert "kept on branch kept-policies" in out.stdout
     kept = repo / "benchmarks" / "policies" / "cpu-walker-x"
     want = tree_files(kept)
-    assert set(want) == {"config.json", "agent/7/state"}  # training checkpoints left out
+    # training checkpoints left out, a fitted imputer kept
+    assert set(want) == {"config.json", "agent/7/state", "imputer_mlp-h10-data-a/params.msgpack"}
     assert sh(repo, "git", "rev-parse", "HEAD").stdout == head
     assert (repo / ".git" / "index").read_bytes() == index
     assert sh(repo, "git", "status", "--porcelain").stdout == ""  # the copy is ignored here
     listed = sh(repo, "git", "ls-tree", "-r", "--name-only", "kept-policies").stdout.split()
     assert sorted(listed) == ["benchmarks/policies/cpu-walker-x/agent/7/state",
-                              "benchmarks/policies/cpu-walker-x/config.json"]
+                              "benchmarks/policies/cpu-walker-x/config.json",
+                              "benchmarks/policies/cpu-walker-x/imputer_mlp-h10-data-a/params.msgpack"]
     # a second policy is added beside the first, on top of the branch's last commit
     sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-y")
     assert sh(repo, "bash", "benchmarks/fetch_policy.sh", "--list").stdout.split() == ["cpu-walker-x", "cpu-walker-y"]
