@@ -21,9 +21,11 @@ src=$1; name=$2; dst=$(dirname "$0")/policies/$name
 [ -f "$src/config.json" ] && [ -d "$src/agent" ] || { echo "$src: no config.json and agent/: not a trained run" >&2; exit 1; }
 [ ! -e "$dst" ] || { echo "$dst exists; remove it first if it is to be replaced" >&2; exit 1; }
 branch=kept-policies
+# in a fresh clone the branch is origin's: new policies go on top of it, never on a new root
+parent=$(git rev-parse -q --verify "refs/heads/$branch" || git rev-parse -q --verify "refs/remotes/origin/$branch" || true)
 case "$name" in
   cpu-*)
-    if git ls-tree -d --name-only "$branch" "benchmarks/policies/$name" 2>/dev/null | grep -q .; then
+    if [ -n "$parent" ] && git ls-tree -d --name-only "$parent" "benchmarks/policies/$name" | grep -q .; then
       echo "$name is already kept on branch $branch; fetch it with benchmarks/fetch_policy.sh" >&2; exit 1
     fi ;;
 esac
@@ -38,12 +40,11 @@ case "$name" in
     # its working tree stay as they are
     top=$(git rev-parse --show-toplevel); rel=benchmarks/policies/$name
     tmp=$(mktemp -d); idx=$tmp/index; trap 'rm -rf "$tmp"' EXIT
-    parent=$(git rev-parse -q --verify "refs/heads/$branch" || true)
     if [ -n "$parent" ]; then GIT_INDEX_FILE=$idx git read-tree "$parent"; fi
     (cd "$top" && GIT_INDEX_FILE=$idx git add -f -- "$rel")
     tree=$(GIT_INDEX_FILE=$idx git write-tree)
     commit=$(git commit-tree "$tree" ${parent:+-p "$parent"} -m "keep policy $name (from $src)")
-    git update-ref "refs/heads/$branch" "$commit" ${parent:+"$parent"}
+    git update-ref "refs/heads/$branch" "$commit"
     echo "kept on branch $branch as $rel (commit ${commit:0:7}); ignored in this branch's tree" ;;
   *)
     echo "now: git add $dst && git commit" ;;

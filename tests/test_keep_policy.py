@@ -82,6 +82,12 @@ def test_cpu_policy_round_trips_through_the_branch_and_leaves_main_alone(repo):
     sh(repo.parent, "git", "clone", "-q", str(repo), str(clone))
     sh(clone, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-y")
     assert tree_files(clone / "benchmarks" / "policies" / "cpu-walker-y") == want
+    # and keeps a new one on top of origin's branch, not on a new root
+    shutil.copytree(repo / "runs", clone / "runs")
+    sh(clone, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-z")
+    assert sh(clone, "bash", "benchmarks/fetch_policy.sh", "--list").stdout.split() == [
+        "cpu-walker-x", "cpu-walker-y", "cpu-walker-z"]
+    assert sh(clone, "git", "rev-parse", "kept-policies~1").stdout == sh(clone, "git", "rev-parse", "origin/kept-policies").stdout
 
 
 def test_bad_names_and_non_cpu_policies(repo):
