@@ -15,14 +15,57 @@
 #   `bash benchmarks/fetch_policy.sh NAME` puts one back in a fresh checkout.
 # - anything else (the GPU policies, which the device's `tables` step evaluates in its own tree):
 #   left in the working tree for the usual `git add benchmarks/policies/NAME` and commit.
+#
+# keep_policy.sh --imputers RUN_DIR cpu-NAME: add to a CPU policy already kept on the branch the
+# imputers fitted beside RUN_DIR since (imputer_*/ that the kept copy lacks); one already kept is
+# never replaced. (For a GPU policy on the checked-out branch: copy the imputer_*/ and git add.)
 set -eu
-[ $# -eq 2 ] || { echo "usage: $0 RUN_DIR NAME" >&2; exit 2; }
+usage() { echo "usage: $0 [--imputers] RUN_DIR NAME" >&2; exit 2; }
+mode=keep
+if [ "${1:-}" = --imputers ]; then mode=imputers; shift; fi
+[ $# -eq 2 ] || usage
 src=$1; name=$2; dst=$(dirname "$0")/policies/$name
 [ -f "$src/config.json" ] && [ -d "$src/agent" ] || { echo "$src: no config.json and agent/: not a trained run" >&2; exit 1; }
-[ ! -e "$dst" ] || { echo "$dst exists; remove it first if it is to be replaced" >&2; exit 1; }
 branch=kept-policies
 # in a fresh clone the branch is origin's: new policies go on top of it, never on a new root
 parent=$(git rev-parse -q --verify "refs/heads/$branch" || git rev-parse -q --verify "refs/remotes/origin/$branch" || true)
+top=$(git rev-parse --show-toplevel); rel=benchmarks/policies/$name
+
+# commit_paths MESSAGE PATH...: a commit on $branch adding PATHs (relative to the top), made
+# through a private index: the checked-out branch, its index and its working tree stay as they are
+commit_paths() {
+  msg=$1; shift
+  tmp=$(mktemp -d); idx=$tmp/index; trap 'rm -rf "$tmp"' EXIT
+  if [ -n "$parent" ]; then GIT_INDEX_FILE=$idx git read-tree "$parent"; fi
+  (cd "$top" && GIT_INDEX_FILE=$idx git add -f -- "$@")
+  tree=$(GIT_INDEX_FILE=$idx git write-tree)
+  commit=$(git commit-tree "$tree" ${parent:+-p "$parent"} -m "$msg")
+  git update-ref "refs/heads/$branch" "$commit"
+  echo "kept on branch $branch as $rel (commit ${commit:0:7}); ignored in this branch's tree"
+}
+
+if [ "$mode" = imputers ]; then
+  case "$name" in cpu-*) ;; *) echo "--imputers is for CPU policies (cpu-*) kept on $branch; for $name copy the imputer_*/ into $dst and git add" >&2; exit 2 ;; esac
+  if [ -z "$parent" ] || ! git ls-tree -d --name-only "$parent" "$rel" | grep -q .; then
+    echo "$name is not kept on branch $branch; keep it first (without --imputers)" >&2; exit 1
+  fi
+  new=()
+  for d in "$src"/imputer_*; do
+    [ -d "$d" ] || continue; b=$(basename "$d")
+    git ls-tree -d --name-only "$parent" "$rel/$b" | grep -q . || new+=("$b")
+  done
+  [ ${#new[@]} -gt 0 ] || { echo "$src has no imputer_*/ that $name lacks on $branch" >&2; exit 1; }
+  mkdir -p "$dst"
+  for b in "${new[@]}"; do
+    [ ! -e "$dst/$b" ] || { echo "$dst/$b exists but is not kept; remove it first" >&2; exit 1; }
+  done
+  paths=()
+  for b in "${new[@]}"; do cp -r "$src/$b" "$dst/"; paths+=("$rel/$b"); echo "adding $b"; done
+  commit_paths "keep ${new[*]} with policy $name (from $src)" "${paths[@]}"
+  exit 0
+fi
+
+[ ! -e "$dst" ] || { echo "$dst exists; remove it first if it is to be replaced" >&2; exit 1; }
 case "$name" in
   cpu-*)
     if [ -n "$parent" ] && git ls-tree -d --name-only "$parent" "benchmarks/policies/$name" | grep -q .; then
@@ -36,16 +79,7 @@ done
 du -sh "$dst"
 case "$name" in
   cpu-*)
-    # a commit on $branch made through a private index: the checked-out branch, its index and
-    # its working tree stay as they are
-    top=$(git rev-parse --show-toplevel); rel=benchmarks/policies/$name
-    tmp=$(mktemp -d); idx=$tmp/index; trap 'rm -rf "$tmp"' EXIT
-    if [ -n "$parent" ]; then GIT_INDEX_FILE=$idx git read-tree "$parent"; fi
-    (cd "$top" && GIT_INDEX_FILE=$idx git add -f -- "$rel")
-    tree=$(GIT_INDEX_FILE=$idx git write-tree)
-    commit=$(git commit-tree "$tree" ${parent:+-p "$parent"} -m "keep policy $name (from $src)")
-    git update-ref "refs/heads/$branch" "$commit"
-    echo "kept on branch $branch as $rel (commit ${commit:0:7}); ignored in this branch's tree" ;;
+    commit_paths "keep policy $name (from $src)" "$rel" ;;
   *)
     echo "now: git add $dst && git commit" ;;
 esac

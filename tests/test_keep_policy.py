@@ -103,3 +103,35 @@ def test_bad_names_and_non_cpu_policies(repo):
     assert "git add" in out.stdout
     assert sh(repo, "git", "status", "--porcelain").stdout.split() == ["??", "benchmarks/policies/"]
     assert sh(repo, "bash", "benchmarks/fetch_policy.sh", "--list").stdout.split() == ["cpu-walker-x"]
+
+
+def test_imputers_fitted_later_join_a_kept_policy(repo):
+    sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-x")
+    before = sh(repo, "git", "rev-parse", "kept-policies").stdout
+    # nothing new beside the run: refused, branch unchanged
+    none = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "cpu-walker-x", ok=False)
+    assert none.returncode == 1 and "lacks" in none.stderr
+    assert sh(repo, "git", "rev-parse", "kept-policies").stdout == before
+    # a second imputer fitted beside the run later is added; the first is left as kept
+    (repo / "runs" / "x" / "imputer_mlp-h10-data-a" / "params.msgpack").write_bytes(b"refit")
+    (repo / "runs" / "x" / "imputer_mlp-h50-data-a").mkdir()
+    (repo / "runs" / "x" / "imputer_mlp-h50-data-a" / "params.msgpack").write_bytes(b"h50")
+    head, index = sh(repo, "git", "rev-parse", "HEAD").stdout, (repo / ".git" / "index").read_bytes()
+    out = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "cpu-walker-x")
+    assert "imputer_mlp-h50-data-a" in out.stdout and "imputer_mlp-h10" not in out.stdout
+    assert sh(repo, "git", "rev-parse", "kept-policies~1").stdout == before
+    assert sh(repo, "git", "rev-parse", "HEAD").stdout == head and (repo / ".git" / "index").read_bytes() == index
+    assert sh(repo, "git", "status", "--porcelain").stdout == ""
+    kept = repo / "benchmarks" / "policies" / "cpu-walker-x"
+    shutil.rmtree(kept)
+    sh(repo, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-x")
+    got = tree_files(kept)
+    assert got["imputer_mlp-h50-data-a/params.msgpack"] == b"h50"
+    assert got["imputer_mlp-h10-data-a/params.msgpack"] == b"imp"
+    assert set(got) == {"config.json", "agent/7/state", "imputer_mlp-h10-data-a/params.msgpack",
+                        "imputer_mlp-h50-data-a/params.msgpack"}
+    # only for a policy already kept, and only for CPU policies
+    unkept = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "cpu-walker-q", ok=False)
+    assert unkept.returncode == 1 and "not kept" in unkept.stderr
+    gpu = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "ppo-preset", ok=False)
+    assert gpu.returncode == 2 and "git add" in gpu.stderr
