@@ -55,7 +55,9 @@ if [ "$mode" = imputers ]; then
     git ls-tree -d --name-only "$parent" "$rel/$b" | grep -q . || new+=("$b")
   done
   [ ${#new[@]} -gt 0 ] || { echo "$src has no imputer_*/ that $name lacks on $branch" >&2; exit 1; }
-  mkdir -p "$dst"
+  # a checkout without the kept copy gets all of it first, never a copy of the imputers alone
+  # (which eval.py could not read and fetch_policy.sh would leave as it is)
+  [ -e "$dst" ] || { git archive "$parent" "$rel" | tar xf - -C "$top"; echo "fetched $name from $branch"; }
   for b in "${new[@]}"; do
     [ ! -e "$dst/$b" ] || { echo "$dst/$b exists but is not kept; remove it first" >&2; exit 1; }
   done
@@ -68,7 +70,7 @@ fi
 [ ! -e "$dst" ] || { echo "$dst exists; remove it first if it is to be replaced" >&2; exit 1; }
 case "$name" in
   cpu-*)
-    if [ -n "$parent" ] && git ls-tree -d --name-only "$parent" "benchmarks/policies/$name" | grep -q .; then
+    if [ -n "$parent" ] && git ls-tree -d --name-only "$parent" "$rel" | grep -q .; then
       echo "$name is already kept on branch $branch; fetch it with benchmarks/fetch_policy.sh" >&2; exit 1
     fi ;;
 esac

@@ -126,6 +126,14 @@ def test_imputers_fitted_later_join_a_kept_policy(repo):
     shutil.rmtree(kept)
     sh(repo, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-x")
     got = tree_files(kept)
+    # where the kept copy is not checked out, the whole of it comes back with the new imputer,
+    # not a directory of imputers alone
+    shutil.rmtree(kept)
+    (repo / "runs" / "x" / "imputer_lstm-h10-data-a").mkdir()
+    (repo / "runs" / "x" / "imputer_lstm-h10-data-a" / "params.msgpack").write_bytes(b"lstm")
+    sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "cpu-walker-x")
+    assert tree_files(kept) == {**got, "imputer_lstm-h10-data-a/params.msgpack": b"lstm"}
+    assert sh(repo, "git", "status", "--porcelain").stdout == ""
     assert got["imputer_mlp-h50-data-a/params.msgpack"] == b"h50"
     assert got["imputer_mlp-h10-data-a/params.msgpack"] == b"imp"
     assert set(got) == {"config.json", "agent/7/state", "imputer_mlp-h10-data-a/params.msgpack",
