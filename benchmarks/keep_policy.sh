@@ -8,17 +8,23 @@
 # Training checkpoints and the portable export are left out: a kept policy is evaluated, not resumed.
 #
 # Where it is kept depends on NAME:
-# - cpu-*: committed to the branch `kept-policies` (made here when missing), not to the checked-out
-#   branch, whose .gitignore ignores benchmarks/policies/cpu-*/. The `device` tool sends every
+# - cpu-*: in the checked-out branch's history but not in its tree. Two commits are made on top of
+#   HEAD: one adding the copy, and one taking it out of the tree again while recording, in the
+#   tracked benchmarks/policies/KEPT.tsv, the commit that holds it. The `device` tool sends every
 #   tracked file and refuses a call past 64 MiB with its carry (2026-12-21: 28.7 MB tracked, 22.5
-#   MB of it CPU policies, plus .whl's 38.7 MB); the CPU policies are not needed there.
+#   MB of it CPU policies, plus .whl's 38.7 MB), and the CPU policies are not needed there; the
+#   working copy stays, ignored (.gitignore: /benchmarks/policies/cpu-*/).
 #   `bash benchmarks/fetch_policy.sh NAME` puts one back in a fresh checkout.
+#   (Until 2026-12-21 they were kept on a side branch, kept-policies, which a new checkout holding
+#   main alone did not have: the policies kept there after 10:16 that day were lost with it.)
 # - anything else (the GPU policies, which the device's `tables` step evaluates in its own tree):
 #   left in the working tree for the usual `git add benchmarks/policies/NAME` and commit.
 #
-# keep_policy.sh --imputers RUN_DIR cpu-NAME: add to a CPU policy already kept on the branch the
-# imputers fitted beside RUN_DIR since (imputer_*/ that the kept copy lacks); one already kept is
-# never replaced. (For a GPU policy on the checked-out branch: copy the imputer_*/ and git add.)
+# keep_policy.sh --imputers RUN_DIR cpu-NAME: add to a CPU policy already kept the imputers fitted
+# beside RUN_DIR since (imputer_*/ that the kept copy lacks), as one more KEPT.tsv line for NAME;
+# one already kept is never replaced. (For a GPU policy: copy the imputer_*/ and git add.)
+#
+# Staged changes of other files stay staged; KEPT.tsv must be as HEAD has it.
 set -eu
 usage() { echo "usage: $0 [--imputers] RUN_DIR NAME" >&2; exit 2; }
 mode=keep
@@ -26,53 +32,67 @@ if [ "${1:-}" = --imputers ]; then mode=imputers; shift; fi
 [ $# -eq 2 ] || usage
 src=$1; name=$2; dst=$(dirname "$0")/policies/$name
 [ -f "$src/config.json" ] && [ -d "$src/agent" ] || { echo "$src: no config.json and agent/: not a trained run" >&2; exit 1; }
-branch=kept-policies
-# in a fresh clone the branch is origin's: new policies go on top of it, never on a new root
-parent=$(git rev-parse -q --verify "refs/heads/$branch" || git rev-parse -q --verify "refs/remotes/origin/$branch" || true)
 top=$(git rev-parse --show-toplevel); rel=benchmarks/policies/$name
+kept=benchmarks/policies/KEPT.tsv
+# the commits KEPT.tsv names for $name, oldest first
+commits_of() { [ -f "$top/$kept" ] && awk -F'\t' -v n="$1" '$1 == n {print $2}' "$top/$kept" || true; }
 
-# commit_paths MESSAGE PATH...: a commit on $branch adding PATHs (relative to the top), made
-# through a private index: the checked-out branch, its index and its working tree stay as they are
-commit_paths() {
-  msg=$1; shift
-  tmp=$(mktemp -d); idx=$tmp/index; trap 'rm -rf "$tmp"' EXIT
-  if [ -n "$parent" ]; then GIT_INDEX_FILE=$idx git read-tree "$parent"; fi
-  (cd "$top" && GIT_INDEX_FILE=$idx git add -f -- "$@")
-  tree=$(GIT_INDEX_FILE=$idx git write-tree)
-  commit=$(git commit-tree "$tree" ${parent:+-p "$parent"} -m "$msg")
-  git update-ref "refs/heads/$branch" "$commit"
-  echo "kept on branch $branch as $rel (commit ${commit:0:7}); ignored in this branch's tree"
+# keep_in_history MESSAGE WHAT PATH...: commit PATHs (relative to the top) on top of HEAD, then a
+# commit without them that adds "NAME<TAB>COMMIT<TAB>WHAT" to KEPT.tsv; both through private
+# indexes, so the real index keeps what it had staged (plus the new KEPT.tsv)
+keep_in_history() {
+  msg=$1; what=$2; shift 2
+  git symbolic-ref -q HEAD >/dev/null || { echo "HEAD is detached: check out a branch to keep $name on" >&2; exit 1; }
+  if [ -e "$top/$kept" ] && ! git ls-files --error-unmatch -- "$top/$kept" >/dev/null 2>&1; then
+    echo "$kept exists but is not tracked: commit or remove it first" >&2; exit 1; fi
+  git diff --quiet HEAD -- "$top/$kept" || { echo "$kept differs from HEAD's: commit or restore it first" >&2; exit 1; }
+  head=$(git rev-parse HEAD)
+  tmp=$(mktemp -d); saved=$tmp/kept.tsv
+  [ -e "$top/$kept" ] && cp "$top/$kept" "$saved"
+  # on any failure before HEAD moves, KEPT.tsv goes back to what it was
+  restore() { if [ -e "$saved" ]; then cp "$saved" "$top/$kept"; else rm -f "$top/$kept"; fi; }
+  trap 'rc=$?; [ "$rc" -eq 0 ] || restore; rm -rf "$tmp"' EXIT
+  GIT_INDEX_FILE=$tmp/i1 git read-tree "$head"
+  (cd "$top" && GIT_INDEX_FILE=$tmp/i1 git add -f -- "$@")
+  with=$(git commit-tree "$(GIT_INDEX_FILE=$tmp/i1 git write-tree)" -p "$head" -m "$msg")
+  [ -e "$top/$kept" ] || printf '# NAME\tCOMMIT holding benchmarks/policies/NAME (or part of it)\tWHAT; written by keep_policy.sh, read by fetch_policy.sh\n' > "$top/$kept"
+  printf '%s\t%s\t%s\n' "$name" "$with" "$what" >> "$top/$kept"
+  GIT_INDEX_FILE=$tmp/i2 git read-tree "$head"
+  (cd "$top" && GIT_INDEX_FILE=$tmp/i2 git add -- "$kept")
+  after=$(git commit-tree "$(GIT_INDEX_FILE=$tmp/i2 git write-tree)" -p "$with" \
+    -m "$rel: out of the tree again, kept in history at ${with:0:12} (benchmarks/policies/KEPT.tsv)")
+  git update-ref -m "keep_policy.sh $name" HEAD "$after" "$head"
+  (cd "$top" && git reset -q -- "$kept")
+  echo "kept in history as $rel (commit ${with:0:7}, recorded in $kept by ${after:0:7}); ignored in the tree"
 }
 
 if [ "$mode" = imputers ]; then
-  case "$name" in cpu-*) ;; *) echo "--imputers is for CPU policies (cpu-*) kept on $branch; for $name copy the imputer_*/ into $dst and git add" >&2; exit 2 ;; esac
-  if [ -z "$parent" ] || ! git ls-tree -d --name-only "$parent" "$rel" | grep -q .; then
-    echo "$name is not kept on branch $branch; keep it first (without --imputers)" >&2; exit 1
-  fi
+  case "$name" in cpu-*) ;; *) echo "--imputers is for CPU policies (cpu-*) kept in history; for $name copy the imputer_*/ into $dst and git add" >&2; exit 2 ;; esac
+  have=$(commits_of "$name")
+  [ -n "$have" ] || { echo "$name is not kept (no line in $kept); keep it first (without --imputers)" >&2; exit 1; }
   new=()
   for d in "$src"/imputer_*; do
-    [ -d "$d" ] || continue; b=$(basename "$d")
-    git ls-tree -d --name-only "$parent" "$rel/$b" | grep -q . || new+=("$b")
+    [ -d "$d" ] || continue; b=$(basename "$d"); found=
+    for c in $have; do git ls-tree -d --name-only "$c" "$rel/$b" | grep -q . && found=1; done
+    [ -n "$found" ] || new+=("$b")
   done
-  [ ${#new[@]} -gt 0 ] || { echo "$src has no imputer_*/ that $name lacks on $branch" >&2; exit 1; }
+  [ ${#new[@]} -gt 0 ] || { echo "$src has no imputer_*/ that $name lacks" >&2; exit 1; }
   # a checkout without the kept copy gets all of it first, never a copy of the imputers alone
   # (which eval.py could not read and fetch_policy.sh would leave as it is)
-  [ -e "$dst" ] || { git archive "$parent" "$rel" | tar xf - -C "$top"; echo "fetched $name from $branch"; }
+  [ -e "$dst" ] || bash "$(dirname "$0")/fetch_policy.sh" "$name"
   for b in "${new[@]}"; do
     [ ! -e "$dst/$b" ] || { echo "$dst/$b exists but is not kept; remove it first" >&2; exit 1; }
   done
   paths=()
   for b in "${new[@]}"; do cp -r "$src/$b" "$dst/"; paths+=("$rel/$b"); echo "adding $b"; done
-  commit_paths "keep ${new[*]} with policy $name (from $src)" "${paths[@]}"
+  keep_in_history "keep ${new[*]} with policy $name (from $src)" "imputers: ${new[*]}" "${paths[@]}"
   exit 0
 fi
 
 [ ! -e "$dst" ] || { echo "$dst exists; remove it first if it is to be replaced" >&2; exit 1; }
 case "$name" in
   cpu-*)
-    if [ -n "$parent" ] && git ls-tree -d --name-only "$parent" "$rel" | grep -q .; then
-      echo "$name is already kept on branch $branch; fetch it with benchmarks/fetch_policy.sh" >&2; exit 1
-    fi ;;
+    [ -z "$(commits_of "$name")" ] || { echo "$name is already kept; fetch it with benchmarks/fetch_policy.sh" >&2; exit 1; } ;;
 esac
 mkdir -p "$dst"
 for f in config.json summary.json metrics.jsonl agent best "$src"/imputer_*; do
@@ -81,7 +101,7 @@ done
 du -sh "$dst"
 case "$name" in
   cpu-*)
-    commit_paths "keep policy $name (from $src)" "$rel" ;;
+    keep_in_history "keep policy $name (from $src)" "policy from $src" "$rel" ;;
   *)
     echo "now: git add $dst && git commit" ;;
 esac

@@ -1,6 +1,7 @@
-"""benchmarks/keep_policy.sh and fetch_policy.sh: a CPU policy kept on the branch kept-policies
-(out of the checked-out tree that the device tool sends) comes back byte for byte, and neither
-script touches the checked-out branch, its index or another copy."""
+"""benchmarks/keep_policy.sh and fetch_policy.sh: a CPU policy kept in the branch's history but out
+of its tree (which the device tool sends) comes back byte for byte, in a clone holding that branch
+alone too (a side branch did not survive into a new checkout, 2026-12-21), while the index's other
+staged changes and the working tree's other files are left as they were."""
 import os
 import shutil
 import subprocess
@@ -10,6 +11,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GIT_ENV = {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.com", "GIT_COMMITTER_NAME": "t",
            "GIT_COMMITTER_EMAIL": "t@example.com", "GIT_CONFIG_GLOBAL": os.devnull, "GIT_CONFIG_NOSYSTEM": "1"}
+KEPT = "benchmarks/policies/KEPT.tsv"
 
 
 def sh(cwd, *args, ok=True):
@@ -24,6 +26,14 @@ def tree_files(d):
             for r, _, fs in os.walk(d) for f in fs}
 
 
+def head_tree(repo):
+    return sorted(sh(repo, "git", "ls-tree", "-r", "--name-only", "HEAD").stdout.split())
+
+
+def kept_lines(repo):
+    return [line.split("\t") for line in (repo / KEPT).read_text().splitlines() if not line.startswith("#")]
+
+
 @pytest.fixture
 def repo(tmp_path):
     if shutil.which("git") is None:
@@ -33,6 +43,7 @@ def repo(tmp_path):
     for s in ("keep_policy.sh", "fetch_policy.sh"):
         shutil.copy(os.path.join(ROOT, "benchmarks", s), r / "benchmarks" / s)
     (r / ".gitignore").write_text("runs/\n/benchmarks/policies/cpu-*/\n")
+    (r / "notes.txt").write_text("a\n")
     sh(r, "git", "init", "-q", "-b", "main")
     sh(r, "git", "add", ".")
     sh(r, "git", "commit", "-q", "-m", "init")
@@ -47,25 +58,35 @@ def repo(tmp_path):
     return r
 
 
-def test_cpu_policy_round_trips_through_the_branch_and_leaves_main_alone(repo):
-    head, index = sh(repo, "git", "rev-parse", "HEAD").stdout, (repo / ".git" / "index").read_bytes()
+def test_cpu_policy_kept_in_history_out_of_the_tree_and_back(repo):
+    init = sh(repo, "git", "rev-parse", "HEAD").stdout.strip()
+    # a change staged beforehand stays staged, and one not staged stays in the working tree
+    (repo / "notes.txt").write_text("a\nstaged\n")
+    sh(repo, "git", "add", "notes.txt")
+    (repo / "notes.txt").write_text("a\nstaged\nunstaged\n")
     out = sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-x")
-    assert "kept on branch kept-policies" in out.stdout
+    assert "kept in history" in out.stdout
     kept = repo / "benchmarks" / "policies" / "cpu-walker-x"
     want = tree_files(kept)
     # training checkpoints left out, a fitted imputer kept
     assert set(want) == {"config.json", "agent/7/state", "imputer_mlp-h10-data-a/params.msgpack"}
-    assert sh(repo, "git", "rev-parse", "HEAD").stdout == head
-    assert (repo / ".git" / "index").read_bytes() == index
-    assert sh(repo, "git", "status", "--porcelain").stdout == ""  # the copy is ignored here
-    listed = sh(repo, "git", "ls-tree", "-r", "--name-only", "kept-policies").stdout.split()
-    assert sorted(listed) == ["benchmarks/policies/cpu-walker-x/agent/7/state",
-                              "benchmarks/policies/cpu-walker-x/config.json",
-                              "benchmarks/policies/cpu-walker-x/imputer_mlp-h10-data-a/params.msgpack"]
-    # a second policy is added beside the first, on top of the branch's last commit
+    # two commits on the branch: the copy, then the tree without it and a KEPT.tsv line naming the first
+    assert sh(repo, "git", "rev-parse", "HEAD~2").stdout.strip() == init
+    (name, commit, what), = kept_lines(repo)
+    assert name == "cpu-walker-x" and what == "policy from runs/x"
+    assert sh(repo, "git", "rev-parse", "HEAD~1").stdout.strip() == commit
+    assert sorted(sh(repo, "git", "ls-tree", "-r", "--name-only", commit).stdout.split()) == [
+        ".gitignore", "benchmarks/fetch_policy.sh", "benchmarks/keep_policy.sh", "benchmarks/policies/cpu-walker-x/agent/7/state",
+        "benchmarks/policies/cpu-walker-x/config.json", "benchmarks/policies/cpu-walker-x/imputer_mlp-h10-data-a/params.msgpack",
+        "notes.txt"]
+    assert head_tree(repo) == [".gitignore", "benchmarks/fetch_policy.sh", "benchmarks/keep_policy.sh", KEPT, "notes.txt"]
+    assert sh(repo, "git", "show", "HEAD:notes.txt").stdout == "a\n"
+    assert sh(repo, "git", "status", "--porcelain").stdout.splitlines() == ["MM notes.txt"]
+    assert sh(repo, "git", "diff", "--cached").stdout.count("+staged") == 1
+    sh(repo, "git", "commit", "-q", "-m", "notes")
+    # a second policy is added after the first
     sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-y")
     assert sh(repo, "bash", "benchmarks/fetch_policy.sh", "--list").stdout.split() == ["cpu-walker-x", "cpu-walker-y"]
-    assert sh(repo, "git", "rev-list", "--count", "kept-policies").stdout.strip() == "2"
 
     shutil.rmtree(kept)
     out = sh(repo, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-x")
@@ -75,19 +96,41 @@ def test_cpu_policy_round_trips_through_the_branch_and_leaves_main_alone(repo):
     assert "left as it is" in sh(repo, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-x").stdout
     assert (kept / "config.json").read_text() == "edited"
     shutil.rmtree(kept)
+    before = sh(repo, "git", "rev-parse", "HEAD").stdout
     again = sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-x", ok=False)
     assert again.returncode == 1 and "already kept" in again.stderr and not kept.exists()
-    # a fresh clone fetches from origin/kept-policies
+    assert sh(repo, "git", "rev-parse", "HEAD").stdout == before
+    # a fresh clone of this branch alone (no other ref) fetches both
     clone = repo.parent / "clone"
-    sh(repo.parent, "git", "clone", "-q", str(repo), str(clone))
-    sh(clone, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-y")
+    sh(repo.parent, "git", "clone", "-q", "--single-branch", "-b", "main", str(repo), str(clone))
+    assert sh(clone, "git", "for-each-ref", "refs/heads").stdout.count("\n") == 1
+    sh(clone, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-y", "cpu-walker-x")
     assert tree_files(clone / "benchmarks" / "policies" / "cpu-walker-y") == want
-    # and keeps a new one on top of origin's branch, not on a new root
+    assert tree_files(clone / "benchmarks" / "policies" / "cpu-walker-x") == want
+    assert sh(clone, "git", "status", "--porcelain").stdout == ""
+    # and keeps a new one on top of its HEAD
     shutil.copytree(repo / "runs", clone / "runs")
     sh(clone, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-z")
     assert sh(clone, "bash", "benchmarks/fetch_policy.sh", "--list").stdout.split() == [
         "cpu-walker-x", "cpu-walker-y", "cpu-walker-z"]
-    assert sh(clone, "git", "rev-parse", "kept-policies~1").stdout == sh(clone, "git", "rev-parse", "origin/kept-policies").stdout
+    assert sh(clone, "git", "rev-parse", "HEAD~2").stdout == sh(clone, "git", "rev-parse", "origin/main").stdout
+
+
+def test_kept_tsv_must_match_head_and_a_failure_leaves_it(repo):
+    sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-x")
+    head, text = sh(repo, "git", "rev-parse", "HEAD").stdout, (repo / KEPT).read_text()
+    (repo / KEPT).write_text(text + "hand-edited\n")
+    shutil.copytree(repo / "runs" / "x", repo / "runs" / "y")
+    out = sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/y", "cpu-walker-y", ok=False)
+    assert out.returncode == 1 and "differs from HEAD" in out.stderr
+    assert sh(repo, "git", "rev-parse", "HEAD").stdout == head and (repo / KEPT).read_text() == text + "hand-edited\n"
+    # detached HEAD: refused, KEPT.tsv as it was
+    (repo / KEPT).write_text(text)
+    shutil.rmtree(repo / "benchmarks" / "policies" / "cpu-walker-y")
+    sh(repo, "git", "checkout", "-q", "--detach")
+    out = sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/y", "cpu-walker-y", ok=False)
+    assert out.returncode == 1 and "detached" in out.stderr
+    assert (repo / KEPT).read_text() == text and sh(repo, "git", "rev-parse", "HEAD").stdout == head
 
 
 def test_bad_names_and_non_cpu_policies(repo):
@@ -98,30 +141,36 @@ def test_bad_names_and_non_cpu_policies(repo):
     assert unknown.returncode == 1 and "not kept" in unknown.stderr and "cpu-walker-x" in unknown.stderr
     not_run = sh(repo, "bash", "benchmarks/keep_policy.sh", "runs", "cpu-walker-z", ok=False)
     assert not_run.returncode == 1 and "not a trained run" in not_run.stderr
+    # a KEPT.tsv line whose commit this clone lacks is named, not half-fetched
+    (repo / KEPT).write_text((repo / KEPT).read_text() + "cpu-walker-gone\t" + "0" * 40 + "\tpolicy\n")
+    gone = sh(repo, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-gone", ok=False)
+    assert gone.returncode == 1 and "not in this clone" in gone.stderr
+    assert not (repo / "benchmarks" / "policies" / "cpu-walker-gone").exists()
+    sh(repo, "git", "checkout", "-q", "--", KEPT)
     # a GPU policy stays in the working tree, to be committed on the checked-out branch
     out = sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "ppo-preset")
     assert "git add" in out.stdout
-    assert sh(repo, "git", "status", "--porcelain").stdout.split() == ["??", "benchmarks/policies/"]
+    assert sh(repo, "git", "status", "--porcelain").stdout.split() == ["??", "benchmarks/policies/ppo-preset/"]
     assert sh(repo, "bash", "benchmarks/fetch_policy.sh", "--list").stdout.split() == ["cpu-walker-x"]
 
 
 def test_imputers_fitted_later_join_a_kept_policy(repo):
     sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "cpu-walker-x")
-    before = sh(repo, "git", "rev-parse", "kept-policies").stdout
+    before = sh(repo, "git", "rev-parse", "HEAD").stdout
     # nothing new beside the run: refused, branch unchanged
     none = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "cpu-walker-x", ok=False)
     assert none.returncode == 1 and "lacks" in none.stderr
-    assert sh(repo, "git", "rev-parse", "kept-policies").stdout == before
+    assert sh(repo, "git", "rev-parse", "HEAD").stdout == before
     # a second imputer fitted beside the run later is added; the first is left as kept
     (repo / "runs" / "x" / "imputer_mlp-h10-data-a" / "params.msgpack").write_bytes(b"refit")
     (repo / "runs" / "x" / "imputer_mlp-h50-data-a").mkdir()
     (repo / "runs" / "x" / "imputer_mlp-h50-data-a" / "params.msgpack").write_bytes(b"h50")
-    head, index = sh(repo, "git", "rev-parse", "HEAD").stdout, (repo / ".git" / "index").read_bytes()
     out = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "cpu-walker-x")
     assert "imputer_mlp-h50-data-a" in out.stdout and "imputer_mlp-h10" not in out.stdout
-    assert sh(repo, "git", "rev-parse", "kept-policies~1").stdout == before
-    assert sh(repo, "git", "rev-parse", "HEAD").stdout == head and (repo / ".git" / "index").read_bytes() == index
+    assert sh(repo, "git", "rev-parse", "HEAD~2").stdout == before
+    assert [line[2] for line in kept_lines(repo)] == ["policy from runs/x", "imputers: imputer_mlp-h50-data-a"]
     assert sh(repo, "git", "status", "--porcelain").stdout == ""
+    assert head_tree(repo) == [".gitignore", "benchmarks/fetch_policy.sh", "benchmarks/keep_policy.sh", KEPT, "notes.txt"]
     kept = repo / "benchmarks" / "policies" / "cpu-walker-x"
     shutil.rmtree(kept)
     sh(repo, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-x")
@@ -138,8 +187,24 @@ def test_imputers_fitted_later_join_a_kept_policy(repo):
     assert got["imputer_mlp-h10-data-a/params.msgpack"] == b"imp"
     assert set(got) == {"config.json", "agent/7/state", "imputer_mlp-h10-data-a/params.msgpack",
                         "imputer_mlp-h50-data-a/params.msgpack"}
+    shutil.rmtree(kept)
+    sh(repo, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-x")
+    assert tree_files(kept) == {**got, "imputer_lstm-h10-data-a/params.msgpack": b"lstm"}
     # only for a policy already kept, and only for CPU policies
     unkept = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "cpu-walker-q", ok=False)
     assert unkept.returncode == 1 and "not kept" in unkept.stderr
     gpu = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "ppo-preset", ok=False)
     assert gpu.returncode == 2 and "git add" in gpu.stderr
+
+
+def test_the_kept_policies_of_this_repository_are_in_its_history():
+    """Every KEPT.tsv line of this repository names a commit it holds, with that policy in it."""
+    if shutil.which("git") is None or not os.path.isdir(os.path.join(ROOT, ".git")):
+        pytest.skip("not a git checkout")
+    if sh(ROOT, "git", "rev-parse", "--is-shallow-repository").stdout.strip() == "true":
+        pytest.skip("a shallow clone lacks the history")
+    lines = [line.split("\t") for line in open(os.path.join(ROOT, KEPT)).read().splitlines() if not line.startswith("#")]
+    assert len(lines) >= 13
+    for name, commit, _ in lines:
+        held = sh(ROOT, "git", "ls-tree", "-r", "--name-only", commit, f"benchmarks/policies/{name}").stdout.split()
+        assert f"benchmarks/policies/{name}/config.json" in held or any("/imputer_" in h for h in held), name
