@@ -158,7 +158,8 @@ def evaluate_entry(entry: dict, args, log=print) -> dict:
     result = fe.evaluate_failures(run, failures, settings, agent, wrap)
     out = {"label": label, "run": run.run_dir, "env": run.spec.env, "checkpoint_step": run.step,
            "checkpoint": "best" if entry["best"] else "latest",
-           "rows": result["rows"], "summary": result["summary"], "timing": result["timing"]}
+           "rows": result["rows"], "summary": result["summary"], "timing": result["timing"],
+           "machine": result["machine"]}
     if run.spec.env == "cassie":
         out["commandability"], out["commandability_note"] = fe.commandability(
             run, failures, settings, agent, wrap)

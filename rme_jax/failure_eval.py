@@ -30,6 +30,7 @@ import numpy as np
 from rme_jax import evaluation
 from rme_jax import imputation as imp
 from rme_jax import masks as masks_lib
+from rme_jax import runlog
 from rme_jax.checkpoint import CheckpointError
 # loading and reports live in their own modules; their public names are this module's too
 from rme_jax.reports import (ROW_COLS, ROW_HEADERS, commandability_table,  # noqa: F401
@@ -133,7 +134,8 @@ def evaluate_failures(run: LoadedRun, failures, settings: EvalSettings, agent=No
     takes (e.g. adds an imputer's). With ``policy_seed=None`` each trained seed runs the same
     compiled program and the seeds axis holds (trained seed, evaluation seed) pairs.
     Returns a dict: 'names', 'rows' (evaluation.failure_rows), 'summary' (evaluation.summarize),
-    'arrays' (return/length/fell/fail_step [F, S, E] numpy), 'timing' (compile_s, run_s).
+    'arrays' (return/length/fell/fail_step [F, S, E] numpy), 'timing' (compile_s, run_s),
+    'machine' (runlog.machine_info: CPU model, device, library versions).
     """
     agent = agent or run.agent
     wrap_params = wrap_params or (lambda p: p)
@@ -159,7 +161,7 @@ def evaluate_failures(run: LoadedRun, failures, settings: EvalSettings, agent=No
     return {"names": names, "masks": np.asarray(masks).tolist(),
             "rows": evaluation.failure_rows(names, arrays),
             "summary": evaluation.summarize(names, arrays["return"], run.env.layout.droppable_names),
-            "arrays": arrays, "timing": timing,
+            "arrays": arrays, "timing": timing, "machine": runlog.machine_info(),
             "episode_steps": int(np.prod(arrays["return"].shape)) * int(
                 settings.episode_length or run.env.config.episode_length)}
 

@@ -17,6 +17,7 @@ import csv
 import json
 import math
 import os
+import platform
 import time
 from typing import Any
 
@@ -57,6 +58,36 @@ def _read_rows(path: str) -> tuple[list[dict[str, Any]], str | None]:
                 t.write(line + "\n")
             return rows, torn
     return rows, None
+
+
+def machine_info() -> dict[str, Any]:
+    """What a result was computed on. The same policy, keys and code give other returns on another
+    CPU model or library version: XLA's code differs and the walker's closed loop amplifies the
+    rounding (benchmarks/RESULTS.md, "The same policy on another CPU")."""
+    import importlib.metadata as md
+
+    import jax
+
+    d = jax.devices()[0]
+    info: dict[str, Any] = {"platform": d.platform, "device": getattr(d, "device_kind", str(d)),
+                            "cpu": _cpu_model(), "python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "brax"):
+        try:
+            info[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            info[pkg] = None
+    return info
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def latest_run_dir(root: str = RUNS_DIR) -> str:

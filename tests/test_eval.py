@@ -73,6 +73,11 @@ def test_eval_cli_writes_its_files_and_agrees_with_make_evaluator(probe_run, loa
     assert data["summary"]["mean"] == pytest.approx(np.mean(list(singles.values())), rel=1e-5)
     assert data["summary"]["min_sensor"] == min(singles, key=singles.get)
     assert "| position,target |" in open(os.path.join(probe_run, f"eval_{tag}.md")).read()
+    # what it ran on, since the same keys give other returns on another CPU or library version
+    machine = data["machine"]
+    assert machine["jax"] == jax.__version__ and machine["platform"] == jax.devices()[0].platform
+    assert machine["cpu"] and machine["mujoco"] and machine["mujoco-mjx"] == machine["mujoco"]
+    assert "- machine: " in open(os.path.join(probe_run, f"eval_{tag}.md")).read()
 
 
 def test_sweep_is_F_S_E_and_equals_evaluation_per_mask(loaded):
@@ -312,6 +317,8 @@ def test_failure_tables_script_on_a_tiny_run(probe_run, tmp_path):
                                 "--imputer-epochs", "2", "--imputer-episodes", "10"]) == 0
     md = open(os.path.join(out, "failure_tables.md")).read()
     assert "| RME |" in md and "| Imputed |" in md and "Figure 8" in md
+    saved = json.load(open(os.path.join(out, "failure_tables.json")))
+    assert [e["machine"]["jax"] for e in saved] == [jax.__version__] * 2
     for f in ("fig3_probe-reach.png", "fig8_probe-reach.png", "failure_tables.json"):
         assert os.path.getsize(os.path.join(out, f)) > 0
     assert os.path.isfile(os.path.join(probe_run, "imputer_mlp-h3", "imputer.json"))  # cached
