@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import time
 
 import jax
 
+from rme_jax import runlog
+
 
 def device_info() -> dict:
-    d = jax.devices()[0]
-    return {"device": getattr(d, "device_kind", str(d)), "platform": d.platform,
-            "jax": jax.__version__, "python": platform.python_version()}
+    """device, platform, CPU model and library versions: rme_jax.runlog.machine_info, which the
+    evaluations record too."""
+    return runlog.machine_info()
 
 
 def peak_bytes() -> int | None:

@@ -11,9 +11,10 @@ kept=$top/benchmarks/policies/KEPT.tsv
 [ $# -ge 1 ] || { echo "usage: $0 NAME [NAME ...] | --list" >&2; exit 2; }
 [ -f "$kept" ] || { echo "no benchmarks/policies/KEPT.tsv here: nothing has been kept" >&2; exit 1; }
 names() { awk -F'\t' '!/^#/ && NF >= 2 && !seen[$1]++ {print $1}' "$kept"; }
+commits_of() { awk -F'\t' -v n="$1" '$1 == n {print $2}' "$kept"; }  # oldest first
 if [ "$1" = --list ]; then names; exit 0; fi
 for name in "$@"; do
-  cs=$(awk -F'\t' -v n="$name" '$1 == n {print $2}' "$kept")
+  cs=$(commits_of "$name")
   [ -n "$cs" ] || { echo "$name: not kept; kept are: $(names | tr '\n' ' ')" >&2; exit 1; }
   for c in $cs; do
     git cat-file -e "$c^{commit}" 2>/dev/null ||
@@ -27,7 +28,7 @@ for name in "$@"; do
     echo "$name: benchmarks/policies/$name exists; left as it is"; continue
   fi
   # the policy, then any imputers kept with it later (never the same file twice)
-  for c in $(awk -F'\t' -v n="$name" '$1 == n {print $2}' "$kept"); do
+  for c in $(commits_of "$name"); do
     git archive "$c" "benchmarks/policies/$name" | tar xf - -C "$top"
   done
   echo "$name: fetched to benchmarks/policies/$name ($(du -sh "$top/benchmarks/policies/$name" | cut -f1))"
