@@ -142,7 +142,7 @@ class TrainingDiverged(RuntimeError):
 def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | None = None,
         max_chunks: int | None = None, max_seconds: float | None = None, progress: bool = True,
         devices: int | None = 1, log=print, started_at: float | None = None,
-        stop: threading.Event | None = None) -> Any:
+        stop: threading.Event | None = None, stop_at_return: float | None = None) -> Any:
     """Train (or resume) the run in ``run_dir``; returns the final stacked training state.
 
     ``stop``: once set (train.py sets it on SIGTERM), the run stops at the end of the chunk in
@@ -235,6 +235,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     chunk_s = eval_s = 0.0  # the latest chunk's (its compile excluded) and evaluation's wall-clock
     last_compile_s = 0.0    # the latest chunk compile: what a chunk of a new length will cost too
     evaluated_at = None     # the iteration last evaluated
+    reached = False         # an evaluation reached stop_at_return
 
     def fits_another() -> bool:
         # a last chunk shorter than the others is a new program: its compile is planned for
@@ -245,7 +246,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
 
     try:
         while iteration < total and (max_chunks is None or chunks_done < max_chunks) \
-                and fits_another() and not (stop is not None and stop.is_set()):
+                and not reached and fits_another() and not (stop is not None and stop.is_set()):
             n = min(cfg.chunk_iterations, total - iteration)
             compile_s = None
             if n not in chunk_fns:
@@ -270,6 +271,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             if cfg.eval_envs and (last or (cfg.eval_every and chunks_done % cfg.eval_every == 0)):
                 rows[-1].update(evaluate(state, iteration))
                 eval_s, evaluated_at = rows[-1]["eval/seconds"], iteration
+                reached = stop_at_return is not None and rows[-1]["eval/return"] >= stop_at_return
             metrics_log.append(rows)
             if last or chunks_done % spec.checkpoint_every == 0:
                 save(iteration, state)
@@ -281,6 +283,10 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
             publish()
         if chunks_done and ckpt.latest_step() != iteration:  # stopped early: keep the last chunk
             save(iteration, state)
+        if reached:
+            log(f"eval return {metrics_log.rows[-1]['eval/return']:.1f} >= {stop_at_return} at iteration "
+                f"{iteration}: stopped (checkpoint {ckpt.latest_step()}); continue with "
+                f"python train.py --resume {run_dir}")
         if stop is not None and stop.is_set():
             if iteration < total:
                 log(f"stopped on request at iteration {iteration} (checkpoint {ckpt.latest_step()}); "

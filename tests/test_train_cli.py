@@ -503,3 +503,19 @@ def test_the_best_evaluation_is_kept_and_eval_loads_it(tmp_path):
     shutil.rmtree(os.path.join(run, driver.BEST_DIR))
     with pytest.raises(CheckpointError, match="no best export"):
         fe.load_run(run, best=True)
+
+
+def test_stop_at_return_ends_the_run_at_the_first_evaluation_that_reaches_it(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
+    # every return reaches -1e9: the run stops after its first evaluated chunk, saved there
+    assert train.main(args + ["--eval-every", "1", "--stop-at-return=-1e9"]) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    assert "eval/return" in rows[-1]
+    assert driver.Checkpointer(os.path.join(run, "checkpoints")).latest_step() == 2
+    assert "stopped (checkpoint 2)" in capsys.readouterr().out
+    # resumed with a return no run reaches, it trains to its end
+    assert train.main(["--resume", run, "--quiet", "--stop-at-return", "1e9"]) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5, 6]
