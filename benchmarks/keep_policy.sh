@@ -24,14 +24,25 @@
 # beside RUN_DIR since (imputer_*/ that the kept copy lacks), as one more KEPT.tsv line for NAME;
 # one already kept is never replaced. (For a GPU policy: copy the imputer_*/ and git add.)
 #
+# keep_policy.sh --resumable RUN_DIR resume-NAME: a run to resume on another machine (config.json,
+# summary.json, metrics.jsonl and its portable/ export, about 10 MB for Cassie), kept in history
+# out of the tree as the cpu-* ones (a GPU run outlives its checkout only in git). Back with
+# `bash benchmarks/fetch_policy.sh resume-NAME`, then copy it to runs/gpu/STEP and carry that.
+#
 # Staged changes of other files stay staged; KEPT.tsv must be as HEAD has it.
 set -eu
-usage() { echo "usage: $0 [--imputers] RUN_DIR NAME" >&2; exit 2; }
+usage() { echo "usage: $0 [--imputers | --resumable] RUN_DIR NAME" >&2; exit 2; }
 mode=keep
 if [ "${1:-}" = --imputers ]; then mode=imputers; shift; fi
+if [ "${1:-}" = --resumable ]; then mode=resumable; shift; fi
 [ $# -eq 2 ] || usage
 src=$1; name=$2; dst=$(dirname "$0")/policies/$name
-[ -f "$src/config.json" ] && [ -d "$src/agent" ] || { echo "$src: no config.json and agent/: not a trained run" >&2; exit 1; }
+if [ "$mode" = resumable ]; then
+  case "$name" in resume-*) ;; *) echo "--resumable keeps resume-NAME (got $name)" >&2; exit 2 ;; esac
+  [ -f "$src/config.json" ] && [ -d "$src/portable" ] || { echo "$src: no config.json and portable/: nothing to resume" >&2; exit 1; }
+else
+  [ -f "$src/config.json" ] && [ -d "$src/agent" ] || { echo "$src: no config.json and agent/: not a trained run" >&2; exit 1; }
+fi
 top=$(git rev-parse --show-toplevel); rel=benchmarks/policies/$name
 kept=benchmarks/policies/KEPT.tsv
 # the commits KEPT.tsv names for $name, oldest first
@@ -90,6 +101,14 @@ if [ "$mode" = imputers ]; then
 fi
 
 [ ! -e "$dst" ] || { echo "$dst exists; remove it first if it is to be replaced" >&2; exit 1; }
+if [ "$mode" = resumable ]; then
+  [ -z "$(commits_of "$name")" ] || { echo "$name is already kept; fetch it with benchmarks/fetch_policy.sh" >&2; exit 1; }
+  mkdir -p "$dst"
+  for f in config.json summary.json metrics.jsonl portable; do [ -e "$src/$f" ] && cp -r "$src/$f" "$dst/"; done
+  du -sh "$dst"
+  keep_in_history "keep resumable run $name (from $src)" "resumable export from $src" "$rel"
+  exit 0
+fi
 case "$name" in
   cpu-*)
     [ -z "$(commits_of "$name")" ] || { echo "$name is already kept; fetch it with benchmarks/fetch_policy.sh" >&2; exit 1; } ;;

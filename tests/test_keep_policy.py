@@ -208,3 +208,24 @@ def test_the_kept_policies_of_this_repository_are_in_its_history():
     for name, commit, _ in lines:
         held = sh(ROOT, "git", "ls-tree", "-r", "--name-only", commit, f"benchmarks/policies/{name}").stdout.split()
         assert f"benchmarks/policies/{name}/config.json" in held or any("/imputer_" in h for h in held), name
+
+
+def test_a_resumable_run_is_kept_in_history_with_its_portable_export(repo):
+    run = repo / "runs" / "x"
+    (run / "portable" / "7").mkdir(parents=True)
+    (run / "portable" / "7" / "state").write_bytes(b"portable" * 50)
+    (run / "metrics.jsonl").write_text('{"iteration": 7}\n')
+    assert sh(repo, "bash", "benchmarks/keep_policy.sh", "--resumable", "runs/x", "cpu-x", ok=False).returncode == 2
+    sh(repo, "bash", "benchmarks/keep_policy.sh", "--resumable", "runs/x", "resume-x")
+    kept = repo / "benchmarks" / "policies" / "resume-x"
+    # what a resume reads; the evaluation exports and training checkpoints stay behind
+    assert set(tree_files(kept)) == {"config.json", "metrics.jsonl", "portable/7/state"}
+    (name, commit, what), = kept_lines(repo)
+    assert name == "resume-x" and what == "resumable export from runs/x"
+    assert "benchmarks/policies/resume-x/portable/7/state" not in head_tree(repo)
+    (repo / ".gitignore").write_text((repo / ".gitignore").read_text() + "/benchmarks/policies/resume-*/\n")
+    shutil.rmtree(kept)
+    sh(repo, "bash", "benchmarks/fetch_policy.sh", "resume-x")
+    assert tree_files(kept)["portable/7/state"] == b"portable" * 50
+    out = sh(repo, "bash", "benchmarks/keep_policy.sh", "--resumable", "runs/x", "resume-x", ok=False)
+    assert out.returncode != 0 and "exists" in out.stderr
