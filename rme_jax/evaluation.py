@@ -112,13 +112,18 @@ def make_evaluator(env, agent, num_episodes: int, episode_length: int | None = N
 
 
 # --- sweeps ------------------------------------------------------------------------------------
-def make_sweep(evaluate):
+def make_sweep(evaluate, masks_per_batch: int | None = None):
     """One jitted program over failures x seeds.
 
     Returns ``run(params, masks [F, K], keys [S, 2], t_fail=0, noise_std=0.0)`` -> dict of
     [F, S, E] arrays. ``t_fail`` and ``noise_std`` are scalars (shared) or [F] (one per
     failure row), so schedules and noise levels are rows of the same sweep (see
     :func:`failure_grid`). Use ``run.lower(...).compile()`` to time compilation separately.
+
+    ``masks_per_batch``: vmap that many failure rows at a time and loop over the batches inside
+    the same program (``jax.lax.map``), so that at most ``masks_per_batch x S x E`` worlds step
+    at once; same results, for CPUs where too many vmapped worlds hang
+    (:func:`cpu_masks_per_batch`). None: every row at once.
     """
 
     def run(params, masks, keys, t_fail=0, noise_std=0.0):
@@ -126,10 +131,34 @@ def make_sweep(evaluate):
         t_fail = jnp.broadcast_to(jnp.asarray(t_fail, jnp.int32), (num,))
         noise_std = jnp.broadcast_to(jnp.asarray(noise_std, jnp.float32), (num,))
         per_seed = jax.vmap(evaluate, in_axes=(None, None, 0, None, None))
-        per_mask = jax.vmap(per_seed, in_axes=(None, 0, None, 0, 0))
-        return per_mask(params, masks, keys, t_fail, noise_std)
+        if masks_per_batch is None or masks_per_batch >= num:
+            per_mask = jax.vmap(per_seed, in_axes=(None, 0, None, 0, 0))
+            return per_mask(params, masks, keys, t_fail, noise_std)
+        return jax.lax.map(lambda row: per_seed(params, row[0], keys, row[1], row[2]),
+                           (masks, t_fail, noise_std), batch_size=masks_per_batch)
 
     return jax.jit(run)
+
+
+# On a CPU, a vmapped Cassie MJX step over more than about 48 worlds can deadlock in XLA:CPU's
+# batched LAPACK Cholesky (docs/cassie.md, section 5); 48 ran in every test of it.
+CPU_MAX_WORLDS = {"cassie": 48}
+
+
+def cpu_masks_per_batch(env_name: str, worlds_per_mask: int, backend: str | None = None) -> int | None:
+    """Failure rows per batch that keep a CPU sweep of ``env_name`` within its safe world count
+    (``worlds_per_mask`` = seeds x episodes); None where no limit applies (other envs, GPUs).
+
+    Raises ValueError when even one row has more worlds than the limit (fewer episodes or seeds
+    per call, then)."""
+    limit = CPU_MAX_WORLDS.get(env_name)
+    if limit is None or (backend or jax.default_backend()) != "cpu":
+        return None
+    if worlds_per_mask > limit:
+        raise ValueError(f"{worlds_per_mask} worlds per failure (seeds x episodes) can hang a CPU "
+                         f"{env_name} sweep (more than {limit} vmapped worlds deadlock XLA:CPU; "
+                         f"docs/cassie.md, section 5): use seeds x episodes <= {limit}")
+    return max(1, limit // worlds_per_mask)
 
 
 def sweep(evaluate, params, masks, keys, t_fail=0, noise_std=0.0):

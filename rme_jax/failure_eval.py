@@ -143,7 +143,8 @@ def evaluate_failures(run: LoadedRun, failures, settings: EvalSettings, agent=No
     masks = jnp.asarray(np.stack([m for _, m in failures]))
     evaluate = evaluation.make_evaluator(run.env, agent, settings.episodes, settings.episode_length,
                                          settings.deterministic, settings.mode)
-    sweep = evaluation.make_sweep(evaluate)
+    sweep = evaluation.make_sweep(evaluate, evaluation.cpu_masks_per_batch(
+        run.spec.env, settings.seeds * settings.episodes))
     noise = settings.noise_std if settings.mode == "noisy" else 0.0
     keys = settings.keys()
     outs, compiled, timing = [], None, {"compile_s": 0.0, "run_s": 0.0}
@@ -207,10 +208,17 @@ def _commandability(make, tests, run, failures, settings, agent, wrap_params):
     masks = jnp.asarray(np.stack([m for _, m in failures]))
     params = wrap_params(run.policy(settings.policy_seed or 0))
     out: dict[str, Any] = {}
+    keys = settings.keys()
+    per_batch = evaluation.cpu_masks_per_batch(run.spec.env, len(keys))  # one world per trial
     for test in tests:
         trial = make(run.env, act_fn, test, init_carry=lambda p: agent.init_carry(p, 1))
-        res = jax.device_get(jax.jit(jax.vmap(jax.vmap(trial, (None, None, 0)), (None, 0, None)))(
-            params, masks, settings.keys()))
+        per_seed = jax.vmap(trial, (None, None, 0))
+        if per_batch is None or per_batch >= len(names):
+            trials = jax.vmap(per_seed, (None, 0, None))
+        else:  # a CPU limit on vmapped worlds (evaluation.cpu_masks_per_batch)
+            def trials(p, ms, ks, per_seed=per_seed):
+                return jax.lax.map(lambda m: per_seed(p, m, ks), ms, batch_size=per_batch)
+        res = jax.device_get(jax.jit(trials)(params, masks, keys))
         out[test] = {}
         for i, name in enumerate(names):
             ok = np.asarray(res["success"][i], bool)
@@ -218,7 +226,11 @@ def _commandability(make, tests, run, failures, settings, agent, wrap_params):
             out[test][name] = {"time_mean": float(times.mean()) if ok.any() else None,
                                "time_std": float(times.std()) if ok.any() else None,
                                "success_rate": float(ok.mean()),
-                               "fell_rate": float(np.mean(res["fell"][i])), "trials": int(ok.size)}
+                               "fell_rate": float(np.mean(res["fell"][i])), "trials": int(ok.size),
+                               # why a trial failed: how far it got (m or deg), how far it drifted
+                               "completed_rate": float(np.mean(res["completed"][i])),
+                               "progress_mean": float(np.mean(res["progress"][i])),
+                               "max_drift_m_mean": float(np.mean(res["max_drift_m"][i]))}
     return out
 
 

@@ -101,7 +101,7 @@ def commandability_table(res: dict[str, Any], label: str = "") -> str:
         for test in tests:
             c = res[test][n]
             if c["time_mean"] is None:
-                row[test] = "✗"
+                row[test] = "✗" + _why_failed(test, c)
             else:
                 row[test] = f"{c['time_mean']:.2f} ± {c['time_std']:.2f}"
                 if c["success_rate"] < 1:
@@ -109,6 +109,20 @@ def commandability_table(res: dict[str, Any], label: str = "") -> str:
         rows.append(row)
     heads = ["failure"] + [f"{label}{t} (s)" for t in tests]
     return evaluation.markdown_table(rows, ["failure"] + tests, heads)
+
+
+def _why_failed(test: str, c: dict[str, Any]) -> str:
+    """' (fell 100%)', ' (done, drift 0.52 m)' or ' (190 deg in time, drift 0.12 m)': why no
+    trial succeeded, from the means over trials (results written before these fields: '')."""
+    if c.get("fell_rate"):
+        return f" (fell {c['fell_rate']:.0%})"
+    if "progress_mean" not in c:
+        return ""
+    drift = f"drift {c['max_drift_m_mean']:.2f} m"
+    if c.get("completed_rate"):
+        return f" (done {c['completed_rate']:.0%}, {drift})"
+    unit = "m" if test == "forward" else "deg"
+    return f" ({c['progress_mean']:.{2 if unit == 'm' else 0}f} {unit} in time, {drift})"
 
 
 def plot_failures(rows, path: str, title: str = "") -> None:

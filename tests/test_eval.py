@@ -262,6 +262,27 @@ def test_video_is_skipped_with_a_reason_where_nothing_renders(probe_run, capsys)
     assert "video skipped: probe-reach has no MuJoCo model" in capsys.readouterr().err
 
 
+def test_a_sweep_batched_over_failures_equals_the_vmapped_one(loaded):
+    run, evaluate, _ = loaded
+    masks = jnp.asarray(np.stack([m for _, m in fe.parse_failures(run.env.layout, "none;each")]))
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    whole = evaluation.make_sweep(evaluate)(run.policy(0), masks, keys)
+    assert masks.shape[0] % 3 != 0  # so that batches of 3 leave lax.map a remainder
+    for per_batch in (1, 3):
+        batched = evaluation.make_sweep(evaluate, per_batch)(run.policy(0), masks, keys)
+        for k in whole:
+            np.testing.assert_allclose(np.asarray(batched[k]), np.asarray(whole[k]), rtol=1e-6, atol=1e-6)
+
+
+def test_cpu_masks_per_batch_keeps_a_cassie_sweep_within_its_world_limit():
+    assert evaluation.cpu_masks_per_batch("walker-walk", 1000, backend="cpu") is None
+    assert evaluation.cpu_masks_per_batch("cassie", 1000, backend="gpu") is None
+    assert evaluation.cpu_masks_per_batch("cassie", 30, backend="cpu") == 1
+    assert evaluation.cpu_masks_per_batch("cassie", 8, backend="cpu") == 6
+    with pytest.raises(ValueError, match="seeds x episodes <= 48"):
+        evaluation.cpu_masks_per_batch("cassie", 49, backend="cpu")
+
+
 def test_commandability_adapter_vmaps_the_cassie_tests(loaded, monkeypatch):
     """envs/cassie_eval.py's contract, stubbed on the probe: time to reach 0.5 along +x."""
     run, _, _ = loaded
@@ -277,9 +298,10 @@ def test_commandability_adapter_vmaps_the_cassie_tests(loaded, monkeypatch):
                 hit = (st.info["x"] > 0.5) & ~jnp.isfinite(done_t)
                 return (st, carry, jnp.where(hit, t + 1.0, done_t)), None
 
-            (_, _, done_t), _ = jax.lax.scan(body, (state, init_carry(params), jnp.inf), jnp.arange(20))
+            (st, _, done_t), _ = jax.lax.scan(body, (state, init_carry(params), jnp.inf), jnp.arange(20))
             ok = jnp.isfinite(done_t)
-            return dict(time_s=jnp.where(ok, done_t, 20.0), success=ok, fell=jnp.zeros((), bool))
+            return dict(time_s=jnp.where(ok, done_t, 20.0), success=ok, fell=jnp.zeros((), bool),
+                        completed=ok, progress=st.info["x"], max_drift_m=jnp.abs(st.info["x"]))
 
         return trial
 
@@ -294,8 +316,14 @@ def test_commandability_adapter_vmaps_the_cassie_tests(loaded, monkeypatch):
     for c in res["forward"].values():
         assert c["trials"] == 4 and 0.0 <= c["success_rate"] <= 1.0
         assert c["time_mean"] is None or 0 < c["time_mean"] <= 20
+        assert c["completed_rate"] == c["success_rate"] and np.isfinite(c["progress_mean"])
     table = fe.commandability_table(res)
     assert "forward (s)" in table and "| target |" in table
+    # batched over failures (the CPU limit on vmapped Cassie worlds, here 4 = one row of 4
+    # seeds at a time): the same trials
+    monkeypatch.setitem(evaluation.CPU_MAX_WORLDS, "cassie", 4)
+    assert evaluation.cpu_masks_per_batch("cassie", 4) == 1
+    assert fe.commandability(cassie_like, failures, fe.EvalSettings(seeds=4))[0] == res
     assert fe.commandability(run, failures, fe.EvalSettings())[0] is None  # not cassie
     # a test whose command the env does not observe is skipped, and the note says why
     fake.TESTS = {"forward": None, "turn": None}
