@@ -5,8 +5,11 @@
 # Steps: throughput, throughput-stale, throughput-contacts, encoder, ppo / ppo-NAME, brax, fidelity, sweep, eval, tables,
 #        cassie-throughput, cassie / cassie-NAME, tdmpc2 / tdmpc2-NAME
 # The archive $OUT/results.tgz is rewritten after every step, so a call cut off by its limit
-# still returns the steps that finished.
+# still returns the steps that finished. A limit of `rest` gives the step what is left of
+# CALL_SECONDS (default 585) since this script started, e.g. `ppo-presetc:300 brax:rest` after a
+# run that stops early (train.py --stop-at-return) leaves brax the time it did not use.
 set -u
+CALL_START=$(date +%s)
 FINAL=${OUT:-/tmp/out}
 OUT=${STAGE:-/tmp/stage}   # everything is staged here and returned as one archive (the tool returns <= 8 files)
 # a fresh stage per call: on a warm machine the last call's files must not come back as this one's
@@ -94,6 +97,10 @@ train_step() {
 EVAL_RUN=${EVAL_RUN:-$RUNS/ppo}
 for item in "$@"; do
   step=${item%%:*}; limit=${item#*:}; [ "$limit" = "$item" ] && limit=300
+  if [ "$limit" = rest ]; then
+    limit=$(( ${CALL_SECONDS:-585} - ($(date +%s) - CALL_START) ))
+    if [ "$limit" -lt 30 ]; then echo "=== $step skipped: ${limit}s of the call left"; continue; fi
+  fi
   echo "=== $step (limit ${limit}s) $(date +%T)"
   case $step in
     throughput)

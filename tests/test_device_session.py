@@ -1,0 +1,29 @@
+"""benchmarks/device_session.sh's step limits, dry-run on the CPU (no GPU, no install)."""
+import os
+import re
+import shutil
+import subprocess
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_session(tmp_path, *steps, **env):
+    if shutil.which("bash") is None or shutil.which("tar") is None:
+        pytest.skip("needs bash and tar")
+    out = subprocess.run(["bash", "benchmarks/device_session.sh", *steps], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120,
+                         env={**os.environ, "NO_INSTALL": "1", "OUT": str(tmp_path / "out"),
+                              "STAGE": str(tmp_path / "stage"), "RUNS": str(tmp_path / "runs"), **env})
+    return out.stdout
+
+
+def test_a_rest_limit_gets_what_is_left_of_the_call(tmp_path):
+    printed = run_session(tmp_path, "nosuch:7", "nosuch2:rest", CALL_SECONDS="100")
+    assert "=== nosuch (limit 7s)" in printed
+    limit = int(re.search(r"=== nosuch2 \(limit (\d+)s\)", printed).group(1))
+    assert 90 <= limit <= 100
+    printed = run_session(tmp_path, "nosuch:rest", CALL_SECONDS="20")
+    assert "=== nosuch skipped: " in printed and "(limit" not in printed
+    assert os.path.isfile(tmp_path / "out" / "results.tgz")  # the archive is still written
