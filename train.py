@@ -195,6 +195,11 @@ def _stop_on_sigterm(stop: threading.Event):
     return lambda: signal.signal(signal.SIGTERM, previous)
 
 
+def _check_stop_at_return(args, spec) -> None:
+    if args.stop_at_return is not None and not getattr(spec.algo_config, "eval_envs", 0):
+        raise SystemExit("--stop-at-return needs evaluations during training (--eval-envs > 0)")
+
+
 def _setup(argv):
     base, _ = _base_parser().parse_known_args(argv)
     if base.resume and not _given(argv, "--algo") and os.path.exists(os.path.join(base.resume, "config.json")):
@@ -230,6 +235,7 @@ def _setup(argv):
         _check_resume_flags(argv, args, spec)
         if _given(argv, "--checkpoint-every"):
             spec = dataclasses.replace(spec, checkpoint_every=args.checkpoint_every)
+        _check_stop_at_return(args, spec)
         run_dir = args.resume
     else:
         cfg = config_lib.apply_overrides(_pick_preset(algo_mod, args.env, args.preset), overrides)
@@ -238,6 +244,7 @@ def _setup(argv):
                               seed=args.seed, num_seeds=args.num_seeds,
                               checkpoint_every=args.checkpoint_every,
                               init_from=_init_from(args))
+        _check_stop_at_return(args, spec)
         run_dir = args.run_dir or new_run_dir(args.env, args.algo, cfg.encoder.kind)
         os.makedirs(run_dir, exist_ok=True)
     return spec, run_dir, args

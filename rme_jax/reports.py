@@ -112,7 +112,7 @@ def commandability_table(res: dict[str, Any], label: str = "") -> str:
 
 
 def _why_failed(test: str, c: dict[str, Any]) -> str:
-    """' (fell 100%)', ' (done, drift 0.52 m)' or ' (190 deg in time, drift 0.12 m)': why no
+    """' (fell 100%)', ' (done 100%, drift 0.52 m)' or ' (190 deg in time, drift 0.12 m)': why no
     trial succeeded, from the means over trials (results written before these fields: '')."""
     if c.get("fell_rate"):
         return f" (fell {c['fell_rate']:.0%})"

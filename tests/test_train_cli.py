@@ -104,6 +104,10 @@ def Checkpointed(run):
 def test_cli_rejects_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit, match="unknown environment 'walker-fly'.*walker-walk"):
         train.main(["--env", "walker-fly"])
+    with pytest.raises(SystemExit, match="--stop-at-return needs evaluations"):
+        train._setup(["--env", "probe-reach", "--run-dir", str(tmp_path / "noeval"), "--eval-envs", "0",
+                      "--stop-at-return", "1"])
+    assert not os.path.exists(tmp_path / "noeval")  # refused before anything is written
     with pytest.raises(SystemExit, match="unknown algorithm"):
         train.main(["--algo", "sac"])
     with pytest.raises(SystemExit, match="unknown encoder 'transformer-xl'; valid: rme"):
