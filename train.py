@@ -54,7 +54,8 @@ def _base_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-dropout", action="store_true", help="disable modality dropout")
     p.add_argument("--checkpoint-every", type=int, default=1, help="checkpoint every N chunks")
     p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override an environment config field (repeatable)")
+                   help="override an environment config field (repeatable); FIELD.SUB=VALUE "
+                        "sets a field of a nested config, e.g. reward.weights=0.1,0.1,...")
     p.add_argument("--max-chunks", type=int, default=None, help="stop after N chunks (resumable)")
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop after this much wall-clock time, at a chunk boundary (resumable)")
@@ -92,9 +93,21 @@ def _parse_env_sets(env_name: str, items: list[str]) -> dict:
         if "=" not in item:
             raise SystemExit(f"--env-set expects FIELD=VALUE, got {item!r}")
         key, value = item.split("=", 1)
+        key, _, sub = key.partition(".")  # FIELD.SUB: a field of a nested config (reward.weights)
         if key not in hints:
             raise SystemExit(f"unknown field {key!r} of {type(cfg).__name__}; valid: "
                              f"{', '.join(f.name for f in dataclasses.fields(cfg))}")
+        if sub:
+            current = out.get(key, getattr(cfg, key))
+            if not dataclasses.is_dataclass(current):
+                raise SystemExit(f"{key!r} of {type(cfg).__name__} has no fields ({item!r})")
+            sub_hints = typing.get_type_hints(type(current))
+            if sub not in sub_hints:
+                raise SystemExit(f"unknown field {sub!r} of {type(current).__name__}; valid: "
+                                 f"{', '.join(f.name for f in dataclasses.fields(current))}")
+            # the nested config's own checks run here (e.g. reward weights summing to 1)
+            out[key] = dataclasses.replace(current, **{sub: config_lib._parser_for(sub_hints[sub])(value)})
+            continue
         if key == "physics":  # a named solver preset of the env
             presets = envs_lib.physics_presets(env_name)
             if value not in presets:

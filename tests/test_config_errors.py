@@ -2,6 +2,7 @@
 what is wrong (no compile: these run in milliseconds)."""
 
 import dataclasses
+import json
 
 import pytest
 
@@ -75,3 +76,26 @@ def test_env_set_needs_a_known_field_and_an_equals_sign():
     with pytest.raises(SystemExit, match="unknown physics preset 'warp'"):
         train._parse_env_sets("walker-walk", ["physics=warp"])
     assert train._parse_env_sets("walker-walk", ["episode_length=7"]) == {"episode_length": 7}
+
+
+def test_env_set_reaches_a_nested_config_and_its_checks():
+    from envs.cassie import CassieConfig, RewardConfig
+    from rme_jax import driver
+
+    w = "0.1,0.1,0.1,0.1,0.15,0.1,0.15,0.1,0.05,0.05"
+    out = train._parse_env_sets("cassie", [f"reward.weights={w}", "reward.yaw_rate_scale=0.2"])
+    want = RewardConfig(weights=(0.1, 0.1, 0.1, 0.1, 0.15, 0.1, 0.15, 0.1, 0.05, 0.05), yaw_rate_scale=0.2)
+    assert out == {"reward": want}
+    assert CassieConfig().reward != want  # not the default
+    import envs
+    assert envs.make("cassie", **out).config.reward == want
+    with pytest.raises(ValueError, match="summing to 1"):
+        train._parse_env_sets("cassie", ["reward.weights=0.5,0.5,0.5,0,0,0,0,0,0,0"])
+    with pytest.raises(SystemExit, match="unknown field 'bonus' of RewardConfig; valid: .*weights"):
+        train._parse_env_sets("cassie", ["reward.bonus=1"])
+    with pytest.raises(SystemExit, match="'episode_length' of CassieConfig has no fields"):
+        train._parse_env_sets("cassie", ["episode_length.x=1"])
+    # the run directory's config.json keeps it, and a resume rebuilds the same env config
+    spec = driver.RunSpec(env="cassie", algo="ppo", algo_config=ppo.Config(), env_overrides=out)
+    again = driver.RunSpec.from_json(json.loads(json.dumps(spec.to_json())))
+    assert driver._env_overrides("cassie", again.env_overrides) == {"reward": want}
