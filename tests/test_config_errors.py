@@ -68,13 +68,15 @@ def test_sharding_asks_for_devices_that_exist_and_an_even_split():
     sharding.check_divisible(7, None)  # one device: anything goes
 
 
+def env_set_refused(env_name, item, match, error=SystemExit):
+    with pytest.raises(error, match=match):
+        train._parse_env_sets(env_name, [item])
+
+
 def test_env_set_needs_a_known_field_and_an_equals_sign():
-    with pytest.raises(SystemExit, match="--env-set expects FIELD=VALUE, got 'episode_length'"):
-        train._parse_env_sets("walker-walk", ["episode_length"])
-    with pytest.raises(SystemExit, match="unknown field 'legs' of .*; valid: .*episode_length"):
-        train._parse_env_sets("walker-walk", ["legs=3"])
-    with pytest.raises(SystemExit, match="unknown physics preset 'warp'"):
-        train._parse_env_sets("walker-walk", ["physics=warp"])
+    env_set_refused("walker-walk", "episode_length", "--env-set expects FIELD=VALUE, got 'episode_length'")
+    env_set_refused("walker-walk", "legs=3", "unknown field 'legs' of .*; valid: .*episode_length")
+    env_set_refused("walker-walk", "physics=warp", "unknown physics preset 'warp'")
     assert train._parse_env_sets("walker-walk", ["episode_length=7"]) == {"episode_length": 7}
 
 
@@ -89,12 +91,9 @@ def test_env_set_reaches_a_nested_config_and_its_checks():
     assert CassieConfig().reward != want  # not the default
     import envs
     assert envs.make("cassie", **out).config.reward == want
-    with pytest.raises(ValueError, match="summing to 1"):
-        train._parse_env_sets("cassie", ["reward.weights=0.5,0.5,0.5,0,0,0,0,0,0,0"])
-    with pytest.raises(SystemExit, match="unknown field 'bonus' of RewardConfig; valid: .*weights"):
-        train._parse_env_sets("cassie", ["reward.bonus=1"])
-    with pytest.raises(SystemExit, match="'episode_length' of CassieConfig has no fields"):
-        train._parse_env_sets("cassie", ["episode_length.x=1"])
+    env_set_refused("cassie", "reward.weights=0.5,0.5,0.5,0,0,0,0,0,0,0", "summing to 1", ValueError)
+    env_set_refused("cassie", "reward.bonus=1", "unknown field 'bonus' of RewardConfig; valid: .*weights")
+    env_set_refused("cassie", "episode_length.x=1", "'episode_length' of CassieConfig has no fields")
     # the run directory's config.json keeps it, and a resume rebuilds the same env config
     spec = driver.RunSpec(env="cassie", algo="ppo", algo_config=ppo.Config(), env_overrides=out)
     again = driver.RunSpec.from_json(json.loads(json.dumps(spec.to_json())))
