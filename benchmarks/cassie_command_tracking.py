@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.cassie import yaw_of
 from rme_jax import failure_eval as fe
 from rme_jax import runlog
 
@@ -42,7 +41,7 @@ def parse_commands(text: str) -> np.ndarray:
 
 
 def track(run, commands: np.ndarray, seconds: float, mask) -> np.ndarray:
-    """[C, steps, 3] heading-frame forward and lateral velocity (m/s) and yaw rate (rad/s)."""
+    """[C, steps, 3] heading-frame forward and lateral velocity (m/s) and world yaw rate (rad/s)."""
     env, agent, params = run.env, run.agent, run.policy(0)
     steps = int(round(seconds / env.dt))
 
@@ -54,12 +53,9 @@ def track(run, commands: np.ndarray, seconds: float, mask) -> np.ndarray:
             action, carry = agent.act(params, st.obs[None], mask[None], carry, (t == 0)[None],
                                       jax.random.fold_in(key, t), True)
             st = env.step(st, action[0])
-            d = st.pipeline_state
-            yaw = yaw_of(d.qpos[3:7])
-            vx, vy = d.qvel[0], d.qvel[1]
-            fwd = jnp.cos(yaw) * vx + jnp.sin(yaw) * vy
-            lat = -jnp.sin(yaw) * vx + jnp.cos(yaw) * vy
-            return (st, carry), jnp.stack([fwd, lat, d.qvel[5]])
+            # the env's own per-step signals, the ones its reward tracks
+            m = st.metrics
+            return (st, carry), jnp.stack([m["vel_x"], m["vel_y"], m["yaw_rate"]])
 
         _, out = jax.lax.scan(body, (state, agent.init_carry(params, 1)), jnp.arange(steps))
         return out
