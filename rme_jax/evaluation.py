@@ -131,13 +131,20 @@ def make_sweep(evaluate, masks_per_batch: int | None = None):
         t_fail = jnp.broadcast_to(jnp.asarray(t_fail, jnp.int32), (num,))
         noise_std = jnp.broadcast_to(jnp.asarray(noise_std, jnp.float32), (num,))
         per_seed = jax.vmap(evaluate, in_axes=(None, None, 0, None, None))
-        if masks_per_batch is None or masks_per_batch >= num:
-            per_mask = jax.vmap(per_seed, in_axes=(None, 0, None, 0, 0))
-            return per_mask(params, masks, keys, t_fail, noise_std)
-        return jax.lax.map(lambda row: per_seed(params, row[0], keys, row[1], row[2]),
-                           (masks, t_fail, noise_std), batch_size=masks_per_batch)
+        return map_rows(lambda row: per_seed(params, row[0], keys, row[1], row[2]),
+                        (masks, t_fail, noise_std), masks_per_batch)
 
     return jax.jit(run)
+
+
+def map_rows(f, rows, per_batch: int | None = None):
+    """``f`` over the leading axis of ``rows`` (a pytree): one ``jax.vmap``, or with
+    ``per_batch`` a ``jax.lax.map`` of vmapped batches of that many rows (same results, fewer
+    rows stepping at once)."""
+    num = jax.tree_util.tree_leaves(rows)[0].shape[0]
+    if per_batch is None or per_batch >= num:
+        return jax.vmap(f)(rows)
+    return jax.lax.map(f, rows, batch_size=per_batch)
 
 
 # On a CPU, a vmapped Cassie MJX step over more than about 48 worlds can deadlock in XLA:CPU's

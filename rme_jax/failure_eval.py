@@ -213,11 +213,9 @@ def _commandability(make, tests, run, failures, settings, agent, wrap_params):
     for test in tests:
         trial = make(run.env, act_fn, test, init_carry=lambda p: agent.init_carry(p, 1))
         per_seed = jax.vmap(trial, (None, None, 0))
-        if per_batch is None or per_batch >= len(names):
-            trials = jax.vmap(per_seed, (None, 0, None))
-        else:  # a CPU limit on vmapped worlds (evaluation.cpu_masks_per_batch)
-            def trials(p, ms, ks, per_seed=per_seed):
-                return jax.lax.map(lambda m: per_seed(p, m, ks), ms, batch_size=per_batch)
+
+        def trials(p, ms, ks, per_seed=per_seed):  # batched on a CPU (cpu_masks_per_batch)
+            return evaluation.map_rows(lambda m: per_seed(p, m, ks), ms, per_batch)
         res = jax.device_get(jax.jit(trials)(params, masks, keys))
         out[test] = {}
         for i, name in enumerate(names):
