@@ -10,6 +10,7 @@ Examples:
   python eval.py --fail each --fail-at-step random      # sensors die mid-episode and stay dead
   python eval.py --run runs/<base> --fail each --impute learned --imputer-data runs/<rme>
   python eval.py --fail left_leg --video walker.mp4     # also render one episode
+  python eval.py --run runs/<fine-tuned> --env-config default   # scored under the env's default reward
 
 Writes eval_<tag>.json / .md / .png into the run directory (or --out-dir): per failure the mean
 and std of the return, the fall rate, the paper's min / max / mean over single failures, and on
@@ -28,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs as envs_lib
 from rme_jax import failure_eval as fe
 from rme_jax import imputation as imp
 from rme_jax.checkpoint import CheckpointError
@@ -78,6 +80,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--video-fail", default=None, help="failure of the video (default: the first)")
     p.add_argument("--tag", default=None, help="file tag (default: from --fail and the mode)")
     p.add_argument("--out-dir", default=None, help="where to write (default: the run directory)")
+    p.add_argument("--env-config", default="run", choices=("run", "default"),
+                   help="evaluate in the env as the run trained it ('run') or with the env's default "
+                        "config ('default'; e.g. a policy fine-tuned under a reshaped reward, scored "
+                        "under the default reward); file tag gets '-envdefault'")
+    p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override an env config field on top of --env-config (repeatable; as "
+                        "train.py's, a nested FIELD.SUB starts from the env's default nested config); "
+                        "file tag gets '-envset'. The observation layout must stay the trained one")
     return p
 
 
@@ -99,7 +109,8 @@ def _main(args, gl_note) -> int:
         noise_std=args.noise_std, fail_at_step=fe.parse_fail_step(args.fail_at_step),
         episode_length=args.episode_length, deterministic=not args.stochastic,
         policy_seed=None if args.policy_seed == "all" else int(args.policy_seed))
-    run = fe.load_run(args.run, args.checkpoint_step, args.env, best=args.best)
+    run = fe.load_run(args.run, args.checkpoint_step, args.env, best=args.best,
+                      env_overrides=_env_overrides(args))
     settings.check_for(run.env)
     failures = fe.parse_failures(run.env.layout, args.fail)
     print(f"run {run.run_dir} ({run.spec.env}, {run.label}), {'best' if args.best else 'checkpoint'} "
@@ -110,6 +121,7 @@ def _main(args, gl_note) -> int:
 
     result = fe.evaluate_failures(run, failures, settings, agent, wrap)
     result.update(run=run.run_dir, env=run.spec.env, checkpoint_step=run.step,
+                  env_config=args.env_config, env_overrides=run.spec.to_json()["env_overrides"],
                   checkpoint="best" if args.best else "latest",
                   settings=settings.to_json(), impute=impute_info,
                   title=f"{run.spec.env} {run.label} ({settings.mode}"
@@ -131,7 +143,9 @@ def _main(args, gl_note) -> int:
         for n in notes:
             print(f"note: {n}", file=sys.stderr)
     tag = args.tag or (fe.report_tag(args.fail, settings, imputer.cfg.name if imputer else None)
-                       + ("-best" if args.best else ""))
+                       + ("-best" if args.best else "")
+                       + ("-envdefault" if args.env_config == "default" else "")
+                       + ("-envset" if args.env_set else ""))
     paths = fe.write_report(result, args.out_dir or run.run_dir, tag)
     if "previous" in paths:
         print(f"an earlier eval with tag {tag!r} was moved to {paths.pop('previous')}", file=sys.stderr)
@@ -139,6 +153,18 @@ def _main(args, gl_note) -> int:
     if args.video:
         _video(run, failures, settings, agent, wrap, args, gl_note)
     return 0
+
+
+def _env_overrides(args) -> dict | None:
+    """--env-config / --env-set -> the env overrides to evaluate under (None: the run's own)."""
+    if args.env_config == "run" and not args.env_set:
+        return None
+    from rme_jax import driver
+    from rme_jax.runlog import latest_run_dir
+
+    spec = driver.load_spec(args.run or latest_run_dir())
+    base = {} if args.env_config == "default" else dict(spec.env_overrides)
+    return {**base, **envs_lib.parse_env_sets(spec.env, args.env_set)}
 
 
 def _learned_imputer(args, run):

@@ -26,7 +26,6 @@ import os
 import signal
 import sys
 import threading
-import typing
 
 import envs as envs_lib
 from rme_jax import config as config_lib
@@ -86,37 +85,11 @@ def _full_parser(algo_mod) -> argparse.ArgumentParser:
 
 
 def _parse_env_sets(env_name: str, items: list[str]) -> dict:
-    cfg = envs_lib.default_config(env_name)
-    hints = typing.get_type_hints(type(cfg))
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"--env-set expects FIELD=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        key, _, sub = key.partition(".")  # FIELD.SUB: a field of a nested config (reward.weights)
-        if key not in hints:
-            raise SystemExit(f"unknown field {key!r} of {type(cfg).__name__}; valid: "
-                             f"{', '.join(f.name for f in dataclasses.fields(cfg))}")
-        if sub:
-            current = out.get(key, getattr(cfg, key))
-            if not dataclasses.is_dataclass(current):
-                raise SystemExit(f"{key!r} of {type(cfg).__name__} has no fields ({item!r})")
-            sub_hints = typing.get_type_hints(type(current))
-            if sub not in sub_hints:
-                raise SystemExit(f"unknown field {sub!r} of {type(current).__name__}; valid: "
-                                 f"{', '.join(f.name for f in dataclasses.fields(current))}")
-            # the nested config's own checks run here (e.g. reward weights summing to 1)
-            out[key] = dataclasses.replace(current, **{sub: config_lib._parser_for(sub_hints[sub])(value)})
-            continue
-        if key == "physics":  # a named solver preset of the env
-            presets = envs_lib.physics_presets(env_name)
-            if value not in presets:
-                raise SystemExit(f"unknown physics preset {value!r} for {env_name}; valid: "
-                                 f"{', '.join(presets) or '(none: this env has one setting)'}")
-            out[key] = presets[value]
-            continue
-        out[key] = config_lib._parser_for(hints[key])(value)
-    return out
+    """envs.parse_env_sets, its errors (unknown fields, failed nested checks) as usage errors."""
+    try:
+        return envs_lib.parse_env_sets(env_name, items)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
 
 
 def _given(argv, flag: str) -> bool:

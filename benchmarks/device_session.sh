@@ -17,8 +17,16 @@ rm -rf "$OUT"; mkdir -p "$OUT" "$FINAL"
 pack() { tar czf "$FINAL/results.tgz.tmp" -C "$OUT" . && mv "$FINAL/results.tgz.tmp" "$FINAL/results.tgz"; }
 trap 'pack; ls -la "$OUT"' EXIT
 # NO_INSTALL=1: use the installed packages (a dry run of the steps on a CPU machine)
+# A warm machine keeps /tmp/site from its first call, but a call that does not carry .whl finds
+# none (2026-12-21 23:31): then the packages installed there by the earlier call are used.
 if [ -z "${NO_INSTALL:-}" ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+  if compgen -G ".whl/*.whl" > /dev/null; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+  elif [ -d /tmp/site/jax ] && [ -d /tmp/site/mujoco ]; then
+    echo "no .whl carried: using the packages an earlier call installed in /tmp/site"
+  else
+    echo "no .whl/*.whl here and nothing installed in /tmp/site: carry .whl" >&2; exit 1
+  fi
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"

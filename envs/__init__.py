@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from typing import Any, Callable
 
 from rme_jax.sensors import UnknownNameError
@@ -123,6 +124,45 @@ def physics_presets(name: str) -> dict:
 
         return dict(PHYSICS_PRESETS)
     return {}
+
+
+def parse_env_sets(name: str, items: list[str]) -> dict[str, Any]:
+    """``--env-set FIELD=VALUE`` items as overrides of env ``name``'s config (``make(name,
+    **overrides)``). ``FIELD.SUB=VALUE`` sets a field of a nested config (Cassie's
+    ``reward.weights``), whose own checks run here; ``physics=NAME`` picks a named solver preset.
+    Raises ValueError naming the valid fields or presets."""
+    from rme_jax.config import _parser_for
+
+    cfg = default_config(name)
+    hints = typing.get_type_hints(type(cfg))
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--env-set expects FIELD=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        key, _, sub = key.partition(".")
+        if key not in hints:
+            raise ValueError(f"unknown field {key!r} of {type(cfg).__name__}; valid: "
+                             f"{', '.join(f.name for f in dataclasses.fields(cfg))}")
+        if sub:
+            current = out.get(key, getattr(cfg, key))
+            if not dataclasses.is_dataclass(current):
+                raise ValueError(f"{key!r} of {type(cfg).__name__} has no fields ({item!r})")
+            sub_hints = typing.get_type_hints(type(current))
+            if sub not in sub_hints:
+                raise ValueError(f"unknown field {sub!r} of {type(current).__name__}; valid: "
+                                 f"{', '.join(f.name for f in dataclasses.fields(current))}")
+            out[key] = dataclasses.replace(current, **{sub: _parser_for(sub_hints[sub])(value)})
+            continue
+        if key == "physics":
+            presets = physics_presets(name)
+            if value not in presets:
+                raise ValueError(f"unknown physics preset {value!r} for {name}; valid: "
+                                 f"{', '.join(presets) or '(none: this env has one setting)'}")
+            out[key] = presets[value]
+            continue
+        out[key] = _parser_for(hints[key])(value)
+    return out
 
 
 def _fields(config) -> dict[str, Any]:

@@ -94,11 +94,16 @@ def checkpoint_step(run_dir: str, step: int | None = None, best: bool = False) -
 
 
 def load_run(run_dir: str | None = None, step: int | None = None, env: str | None = None,
-             best: bool = False) -> LoadedRun:
+             best: bool = False, env_overrides: dict | None = None) -> LoadedRun:
     """Restore the agent params of a run (default: the latest run in runs/).
 
     ``best``: the export of the run's best no-failure evaluation (``run_dir/best``) instead of
     the latest one (``step`` must then be None or that export's step).
+
+    ``env_overrides``: evaluate in the env built with these overrides instead of the run's own
+    (``{}``: the env's defaults), e.g. a policy fine-tuned under a reshaped reward scored under
+    the default one. ``spec.env_overrides`` of the result are the ones used. The observation
+    (its sensor layout) must stay the one the policy was trained on, else CheckpointError.
 
     Raises CheckpointError if ``env`` is given and differs from the run's, or the checkpoint was
     made by another env, algorithm or network than the run's config.json describes.
@@ -119,7 +124,20 @@ def load_run(run_dir: str | None = None, step: int | None = None, env: str | Non
                                   f"{key}={meta.get(key)!r}, but {run_dir}/config.json has "
                                   f"{key}={want[key]!r}")
     _check_network(run_dir, meta.get("network", {}), want["network"])
-    env_obj, trainer = driver.build(spec)
+    if env_overrides is not None and env_overrides != spec.env_overrides:
+        trained_layout = driver.build(spec)[0].layout
+        spec = dataclasses.replace(spec, env_overrides=dict(env_overrides))
+        env_obj, trainer = driver.build(spec)
+        if env_obj.layout != trained_layout:
+            was = {x.name: x for x in trained_layout.sensors}
+            now = {x.name: x for x in env_obj.layout.sensors}
+            differ = sorted(n for n in was.keys() | now.keys() if was.get(n) != now.get(n))
+            raise CheckpointError(
+                f"the env with overrides {env_overrides} observes sensors {differ} otherwise than "
+                f"run {run_dir} was trained on ({env_obj.layout.obs_size} numbers, trained on "
+                f"{trained_layout.obs_size}): its policy cannot read them")
+    else:
+        env_obj, trainer = driver.build(spec)
     keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
     like = jax.eval_shape(jax.vmap(trainer.init), keys)
     expect = {k: want[k] for k in ("env", "algo", "num_seeds")}

@@ -91,7 +91,7 @@ def test_env_set_reaches_a_nested_config_and_its_checks():
     assert CassieConfig().reward != want  # not the default
     import envs
     assert envs.make("cassie", **out).config.reward == want
-    env_set_refused("cassie", "reward.weights=0.5,0.5,0.5,0,0,0,0,0,0,0", "summing to 1", ValueError)
+    env_set_refused("cassie", "reward.weights=0.5,0.5,0.5,0,0,0,0,0,0,0", "summing to 1")
     env_set_refused("cassie", "reward.bonus=1", "unknown field 'bonus' of RewardConfig; valid: .*weights")
     env_set_refused("cassie", "episode_length.x=1", "'episode_length' of CassieConfig has no fields")
     # the run directory's config.json keeps it, and a resume rebuilds the same env config

@@ -171,6 +171,47 @@ def test_clear_errors_for_another_env_network_or_sensor(probe_run, tmp_path):
         fe.load_run(other)
 
 
+def test_env_config_scores_a_run_in_another_env_config(probe_run, tmp_path):
+    """--env-config default / --env-set: the same policy in the env's default config (or with a
+    field changed); the result says which overrides it ran under and carries its own tag."""
+    wide = str(tmp_path / "wide")  # the same checkpoints, as if trained with step_size 0.5
+    shutil.copytree(probe_run, wide)
+    cfg = json.load(open(os.path.join(wide, "config.json")))
+    cfg["env_overrides"] = {"step_size": 0.5}
+    json.dump(cfg, open(os.path.join(wide, "config.json"), "w"))
+
+    def returns(run, *flags):
+        out = str(tmp_path / f"out{len(os.listdir(tmp_path))}")
+        assert eval_cli.main(["--run", run, "--fail", "none;target", "--episodes", "4", "--seeds", "1",
+                              "--out-dir", out, *flags]) == 0
+        (name,) = [f for f in os.listdir(out) if f.endswith(".json")]
+        data = json.load(open(os.path.join(out, name)))
+        return name, data["env_overrides"], np.asarray(data["returns"])
+
+    name, used, plain = returns(probe_run)
+    assert name == "eval_none_target.json" and used == {}
+    name, used, own = returns(wide)
+    assert used == {"step_size": 0.5} and name == "eval_none_target.json"
+    assert not np.allclose(own, plain)  # twice the step size moves the probe differently
+    name, used, default = returns(wide, "--env-config", "default")
+    assert name == "eval_none_target-envdefault.json" and used == {}
+    np.testing.assert_allclose(default, plain, rtol=1e-6)
+    name, used, set_back = returns(wide, "--env-set", "step_size=0.25")
+    assert name == "eval_none_target-envset.json" and used == {"step_size": 0.25}
+    np.testing.assert_allclose(set_back, plain, rtol=1e-6)
+    assert fe.load_run(wide, env_overrides={}).env.config.step_size == 0.25
+    with pytest.raises(SystemExit, match="unknown field 'legs' of ProbeConfig"):
+        eval_cli.main(["--run", wide, "--env-set", "legs=2"])
+
+
+def test_env_config_refuses_an_env_whose_observation_the_policy_cannot_read():
+    kept = "benchmarks/policies/ppo-cassie"  # in the tree: a Cassie policy observing (vx, yaw_rate)
+    run = fe.load_run(kept, env_overrides=envs.parse_env_sets("cassie", ["reward.yaw_rate_scale=0.1"]))
+    assert run.env.config.reward.yaw_rate_scale == 0.1 and run.spec.env_overrides["reward"].yaw_rate_scale == 0.1
+    with pytest.raises(CheckpointError, match="observes sensors \\['command'\\] otherwise than .*\\(40 numbers, trained on 39\\): its policy cannot"):
+        fe.load_run(kept, env_overrides={"commands": ("vx", "vy", "yaw_rate")})
+
+
 def test_bad_flags_and_paths_say_what_is_wrong(probe_run, tmp_path):
     with pytest.raises(SystemExit, match="is not a run directory"):
         eval_cli.main(["--run", str(tmp_path / "missing")])
