@@ -125,7 +125,9 @@ def _main(args, gl_note) -> int:
                   checkpoint="best" if args.best else "latest",
                   settings=settings.to_json(), impute=impute_info,
                   title=f"{run.spec.env} {run.label} ({settings.mode}"
-                        + (", learned imputation" if impute_info else "") + ")")
+                        + (", learned imputation" if impute_info else "")
+                        + (", env defaults" if args.env_config == "default" else "")
+                        + (", env set " + " ".join(args.env_set) if args.env_set else "") + ")")
     if imputer is not None:
         result["imputation_curves"] = fe.imputation_curves(run, imputer, imputer_params, failures, settings)
     if run.spec.env == "cassie" and not args.no_commandability:

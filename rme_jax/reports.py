@@ -73,7 +73,7 @@ def _write_atomic(path: str, write) -> None:
 def markdown_report(result: dict[str, Any]) -> str:
     s = result["summary"]
     lines = [f"# Failure evaluation: {result.get('title', '')}", ""]
-    for k in ("run", "checkpoint_step", "settings", "impute", "machine"):
+    for k in ("run", "checkpoint_step", "env_config", "env_overrides", "settings", "impute", "machine"):
         if result.get(k) is not None:
             lines.append(f"- {k}: `{json.dumps(result[k]) if isinstance(result[k], dict) else result[k]}`")
     lines += [f"- note: {n}" for n in result.get("notes", [])]

@@ -186,6 +186,10 @@ def test_env_config_scores_a_run_in_another_env_config(probe_run, tmp_path):
                               "--out-dir", out, *flags]) == 0
         (name,) = [f for f in os.listdir(out) if f.endswith(".json")]
         data = json.load(open(os.path.join(out, name)))
+        md = open(os.path.join(out, name[:-5] + ".md")).read()
+        assert f"- env_overrides: `{json.dumps(data['env_overrides'])}`" in md
+        assert f"- env_config: `{'default' if '--env-config' in flags else 'run'}`" in md
+        returns.last_title = data["title"]
         return name, data["env_overrides"], np.asarray(data["returns"])
 
     name, used, plain = returns(probe_run)
@@ -195,9 +199,11 @@ def test_env_config_scores_a_run_in_another_env_config(probe_run, tmp_path):
     assert not np.allclose(own, plain)  # twice the step size moves the probe differently
     name, used, default = returns(wide, "--env-config", "default")
     assert name == "eval_none_target-envdefault.json" and used == {}
+    assert returns.last_title.endswith("(dead, env defaults)")
     np.testing.assert_allclose(default, plain, rtol=1e-6)
     name, used, set_back = returns(wide, "--env-set", "step_size=0.25")
     assert name == "eval_none_target-envset.json" and used == {"step_size": 0.25}
+    assert returns.last_title.endswith("(dead, env set step_size=0.25)")
     np.testing.assert_allclose(set_back, plain, rtol=1e-6)
     assert fe.load_run(wide, env_overrides={}).env.config.step_size == 0.25
     with pytest.raises(SystemExit, match="unknown field 'legs' of ProbeConfig"):
