@@ -76,6 +76,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--imputer-episodes", type=int, default=200, help="episodes of training data")
     p.add_argument("--imputer-epochs", type=int, default=200, help="training epochs")
     p.add_argument("--no-commandability", action="store_true", help="skip Cassie's Table-1 tests")
+    p.add_argument("--command-trials", default="fixed", choices=fe.COMMAND_TRIALS,
+                   help="Cassie's Table-1 trials: each from the same keyframe ('fixed'; a "
+                        "deterministic policy then repeats one trial), or 'perturbed': each at a gait "
+                        "phase, pelvis velocity noise and (with --env-set randomize=true) stage-1 "
+                        "dynamics drawn from its evaluation seed")
     p.add_argument("--video", default=None, metavar="PATH", help="render one episode to PATH (.mp4/.gif)")
     p.add_argument("--video-fail", default=None, help="failure of the video (default: the first)")
     p.add_argument("--tag", default=None, help="file tag (default: from --fail and the mode)")
@@ -108,7 +113,8 @@ def _main(args, gl_note) -> int:
         episodes=args.episodes, seeds=args.seeds, seed=args.seed, mode=args.mode,
         noise_std=args.noise_std, fail_at_step=fe.parse_fail_step(args.fail_at_step),
         episode_length=args.episode_length, deterministic=not args.stochastic,
-        policy_seed=None if args.policy_seed == "all" else int(args.policy_seed))
+        policy_seed=None if args.policy_seed == "all" else int(args.policy_seed),
+        command_trials=args.command_trials)
     run = fe.load_run(args.run, args.checkpoint_step, args.env, best=args.best,
                       env_overrides=_env_overrides(args))
     settings.check_for(run.env)

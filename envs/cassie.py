@@ -395,11 +395,13 @@ class Cassie(MjxEnv):
         return self.reset_with(rng)
 
     def reset_with(self, rng: jax.Array, command: jax.Array | None = None, yaw=None, phase=None,
-                   evaluation: bool = False):
+                   evaluation: bool = False, perturb: bool = False):
         """Reset at the home pose; ``None`` arguments are drawn from ``rng``.
 
         ``evaluation`` (static) gives a test episode: nominal dynamics, no velocity noise, no
-        pushes, and the command held for the whole episode. Returns (data, obs, info).
+        pushes, and the command held for the whole episode. ``perturb`` (static, with
+        ``evaluation``) keeps the training reset's pelvis velocity noise and per-episode dynamics
+        (randomised where ``config.randomize``) in the test episode. Returns (data, obs, info).
         """
         k_cmd, k_yaw, k_phase, k_vel, k_dyn = jax.random.split(rng, 5)
         command = self.sample_command(k_cmd) if command is None else jnp.asarray(command, jnp.float32)
@@ -409,8 +411,9 @@ class Cassie(MjxEnv):
         qpos = qpos.at[3:7].set(jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]))
         m = self.mj_model
         noise = self.config.init_vel_noise * jax.random.uniform(k_vel, (6,), minval=-1.0, maxval=1.0)
-        qvel = jnp.zeros(m.nv).at[:6].set(0.0 if evaluation else noise)
-        dynamics = nominal_dynamics(m.nbody, m.nv) if evaluation else self._dynamics(k_dyn)
+        nominal = evaluation and not perturb
+        qvel = jnp.zeros(m.nv).at[:6].set(0.0 if nominal else noise)
+        dynamics = nominal_dynamics(m.nbody, m.nv) if nominal else self._dynamics(k_dyn)
         info = dict(
             rng=rng, steps=jnp.zeros((), jnp.int32), phase=phase, command=command,
             command_fixed=jnp.asarray(float(evaluation)), pushes=jnp.asarray(float(not evaluation)),
@@ -423,9 +426,13 @@ class Cassie(MjxEnv):
         data = mjx.kinematics(model, data)
         return data, self.observe(data, info), info
 
-    def eval_reset(self, rng: jax.Array, command: jax.Array) -> State:
-        """A test episode's first state (see ``reset_with(evaluation=True)``), facing +x at phase 0."""
-        data, obs, info = self.reset_with(rng, command, yaw=0.0, phase=0.0, evaluation=True)
+    def eval_reset(self, rng: jax.Array, command: jax.Array, perturb: bool = False) -> State:
+        """A test episode's first state (see ``reset_with(evaluation=True)``), facing +x at gait
+        phase 0; ``perturb`` (static): at a gait phase drawn from ``rng``, with the pelvis velocity
+        noise and the per-episode dynamics of a training reset (randomised if config.randomize),
+        so that repeated trials differ."""
+        data, obs, info = self.reset_with(rng, command, yaw=0.0, phase=None if perturb else 0.0,
+                                          evaluation=True, perturb=perturb)
         # the same bookkeeping as MjxEnv.reset
         info = dict(info, t=jnp.zeros((), jnp.int32), truncation=jnp.zeros(()), nan=jnp.zeros(()))
         metrics = {k: jnp.zeros(()) for k in self.metric_names}

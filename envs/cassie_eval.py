@@ -1,7 +1,9 @@
 """Commandability of a Cassie policy in simulation (the paper's Table 1), for eval.py.
 
 Two tests, each from the home keyframe at rest (the same start as training episodes), facing +x,
-nominal dynamics, no pushes, the command held fixed for the whole test:
+nominal dynamics, no pushes, the command held fixed for the whole test (``perturb=True``: each
+trial from a gait phase, pelvis velocity noise and, where the env randomises, dynamics drawn
+from its key, so that the trials of a deterministic policy differ):
 
 * ``forward``: command 0.25 m/s forward; time until the pelvis has travelled 2.43 m (8 ft) along
   its initial heading. Ideal 9.72 s.
@@ -56,7 +58,7 @@ def unobserved_command(env, test: str) -> str | None:
 
 
 def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | None = None,
-                        init_carry: Callable[[Any], Any] | None = None):
+                        init_carry: Callable[[Any], Any] | None = None, perturb: bool = False):
     """Build ``run(params, mask[K], key) -> dict`` of scalars for one commandability test.
 
     Args:
@@ -65,6 +67,9 @@ def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | N
       test: 'forward' or 'turn'.
       max_seconds: simulated time limit (default: twice the ideal time).
       init_carry: ``params -> carry`` for a batch of one (e.g. ``lambda p: agent.init_carry(p, 1)``).
+      perturb: start each trial from ``env.eval_reset(key, command, perturb=True)`` (a gait
+        phase, pelvis velocity noise and, where the env randomises, dynamics drawn from the trial's
+        key) instead of the same keyframe, so that trials of a deterministic policy differ.
     Returns:
       run(params, mask, key) -> dict(time_s, success, fell, completed, progress, max_drift_m):
       time_s is the completion time (max_seconds when not completed); progress is metres
@@ -86,7 +91,8 @@ def make_commandability(env, act_fn: Callable, test: str, max_seconds: float | N
 
     def run(params, mask, key):
         k_reset, k_act = jax.random.split(key)
-        state = env.eval_reset(k_reset, jnp.asarray(command, jnp.float32))
+        command_ = jnp.asarray(command, jnp.float32)
+        state = env.eval_reset(k_reset, command_, perturb=True) if perturb else env.eval_reset(k_reset, command_)
         data0 = state.pipeline_state
         xy0, c0, yaw0 = data0.qpos[0:2], centre(data0), yaw_of(data0.qpos[3:7])
         heading0 = jnp.stack([jnp.cos(yaw0), jnp.sin(yaw0)])  # eval_reset faces +x (yaw0 = 0)

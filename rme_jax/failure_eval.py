@@ -63,6 +63,9 @@ def parse_fail_step(text) -> int:
     return step
 
 
+COMMAND_TRIALS = ("fixed", "perturbed")
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalSettings:
     episodes: int = 10  # per seed
@@ -74,6 +77,7 @@ class EvalSettings:
     episode_length: int | None = None
     deterministic: bool = True
     policy_seed: int | None = 0  # trained seed to evaluate; None: every trained seed
+    command_trials: str = "fixed"  # Cassie commandability: 'fixed' start or 'perturbed' per trial
 
     def __post_init__(self):
         if self.episodes < 1 or self.seeds < 1:
@@ -82,6 +86,9 @@ class EvalSettings:
             raise ValueError(f"--noise-std must be a finite number >= 0, got {self.noise_std}")
         if self.episode_length is not None and self.episode_length < 1:
             raise ValueError(f"--episode-length must be >= 1, got {self.episode_length}")
+        if self.command_trials not in COMMAND_TRIALS:
+            raise ValueError(f"--command-trials must be one of {', '.join(COMMAND_TRIALS)}, "
+                             f"got {self.command_trials!r}")
 
     def check_for(self, env) -> None:
         """Settings that only make sense against the env: episodes no longer than the env's own
@@ -116,6 +123,8 @@ def report_tag(fail: str, settings: EvalSettings, impute: str | None = None) -> 
         tag += f"_impute-{impute}"
     if settings.policy_seed != 0:
         tag += "_pall" if settings.policy_seed is None else f"_p{settings.policy_seed}"
+    if settings.command_trials != "fixed":
+        tag += f"_cmd-{settings.command_trials}"
     return tag
 
 
@@ -211,7 +220,8 @@ def _commandability(make, tests, run, failures, settings, agent, wrap_params):
     keys = settings.keys()
     per_batch = evaluation.cpu_masks_per_batch(run.spec.env, len(keys))  # one world per trial
     for test in tests:
-        trial = make(run.env, act_fn, test, init_carry=lambda p: agent.init_carry(p, 1))
+        perturb = {"perturb": True} if settings.command_trials == "perturbed" else {}
+        trial = make(run.env, act_fn, test, init_carry=lambda p: agent.init_carry(p, 1), **perturb)
         per_seed = jax.vmap(trial, (None, None, 0))
 
         def trials(p, ms, ks, per_seed=per_seed):  # batched on a CPU (cpu_masks_per_batch)

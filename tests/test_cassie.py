@@ -467,3 +467,30 @@ def test_commandability_runs_vmapped_over_masks(env):
     np.testing.assert_allclose(out["time_s"], 0.5)
     assert not out["success"].any() and not out["fell"].any() and not out["completed"].any()
     assert (np.abs(out["progress"]) < 0.1).all() and (out["max_drift_m"] < 0.05).all()
+
+
+def test_a_perturbed_eval_reset_differs_per_key_and_a_fixed_one_does_not(env):
+    """Commandability trials (``--command-trials perturbed``): each start draws its gait phase,
+    pelvis velocity noise and (where the env randomises) dynamics from its key; the fixed start
+    is the same keyframe whatever the key. Both hold their command and never push."""
+    cmd = jnp.array([0.0, 0.0, 0.26])
+    k1, k2 = jax.random.split(jax.random.PRNGKey(5))
+    fixed = [env.eval_reset(k, cmd) for k in (k1, k2)]
+    for s in fixed:
+        assert float(s.info["phase"]) == 0.0 and not np.any(np.asarray(s.pipeline_state.qvel))
+    np.testing.assert_array_equal(np.asarray(fixed[0].obs), np.asarray(fixed[1].obs))
+    pert = [env.eval_reset(k, cmd, perturb=True) for k in (k1, k2)]
+    phases = [float(s.info["phase"]) for s in pert]
+    assert phases[0] != phases[1] and all(0.0 <= p < 1.0 for p in phases)
+    for s in pert:
+        v = np.asarray(s.pipeline_state.qvel[:6])
+        assert np.any(v != 0) and np.all(np.abs(v) <= env.config.init_vel_noise)
+        assert not np.any(np.asarray(s.pipeline_state.qvel[6:]))
+        assert float(s.info["command_fixed"]) == 1.0 and float(s.info["pushes"]) == 0.0
+        np.testing.assert_array_equal(np.asarray(s.info["command"]), np.asarray(cmd))
+        np.testing.assert_array_equal(np.asarray(s.info["mass_scale"]), 1.0)  # env not randomised
+    assert not np.allclose(np.asarray(pert[0].obs), np.asarray(pert[1].obs))
+    randomised = envs.make("cassie", randomize=True)
+    masses = np.asarray(randomised.eval_reset(k1, cmd, perturb=True).info["mass_scale"])
+    assert np.any(masses != 1.0) and np.all((masses >= 0.8) & (masses <= 1.2))
+    np.testing.assert_array_equal(np.asarray(randomised.eval_reset(k1, cmd).info["mass_scale"]), 1.0)

@@ -334,7 +334,11 @@ def test_commandability_adapter_vmaps_the_cassie_tests(loaded, monkeypatch):
     """envs/cassie_eval.py's contract, stubbed on the probe: time to reach 0.5 along +x."""
     run, _, _ = loaded
 
-    def make_commandability(env, act_fn, test, max_seconds=None, init_carry=None):
+    asked = []
+
+    def make_commandability(env, act_fn, test, max_seconds=None, init_carry=None, **options):
+        asked.append(options)
+
         def trial(params, mask, key):
             state = env.reset(key)
 
@@ -359,7 +363,12 @@ def test_commandability_adapter_vmaps_the_cassie_tests(loaded, monkeypatch):
     cassie_like = dataclasses.replace(run, spec=dataclasses.replace(run.spec, env="cassie"))
     failures = fe.parse_failures(run.env.layout, "none;target")
     res, note = fe.commandability(cassie_like, failures, fe.EvalSettings(seeds=4))
-    assert note == "ok" and set(res["forward"]) == {"none", "target"}
+    assert note == "ok" and set(res["forward"]) == {"none", "target"} and asked[-1] == {}
+    fe.commandability(cassie_like, failures, fe.EvalSettings(seeds=2, command_trials="perturbed"))
+    assert asked[-1] == {"perturb": True}  # --command-trials perturbed reaches the trials
+    assert fe.report_tag("each", fe.EvalSettings(command_trials="perturbed")) == "each_cmd-perturbed"
+    with pytest.raises(ValueError, match="--command-trials must be one of fixed, perturbed, got 'random'"):
+        fe.EvalSettings(command_trials="random")
     for c in res["forward"].values():
         assert c["trials"] == 4 and 0.0 <= c["success_rate"] <= 1.0
         assert c["time_mean"] is None or 0 < c["time_mean"] <= 20
