@@ -118,18 +118,30 @@ def make_for_brax_training(name: str, **overrides):
 
 def physics_presets(name: str) -> dict:
     """Named solver settings of a registered environment (``--env-set physics=NAME``)."""
+    return named_configs(name, "physics")
+
+
+def named_configs(name: str, field: str) -> dict:
+    """Named values of a nested config field of a registered environment (``--env-set
+    FIELD=NAME``): the walkers' solver settings (``physics``), Cassie's rewards (``reward``)."""
     _entry(name)
-    if name.startswith("walker-"):
+    if name.startswith("walker-") and field == "physics":
         from envs.walker import PHYSICS_PRESETS
 
         return dict(PHYSICS_PRESETS)
+    if name == "cassie" and field == "reward":
+        from envs.cassie import REWARD_PRESETS
+
+        return dict(REWARD_PRESETS)
     return {}
 
 
 def parse_env_sets(name: str, items: list[str]) -> dict[str, Any]:
     """``--env-set FIELD=VALUE`` items as overrides of env ``name``'s config (``make(name,
     **overrides)``). ``FIELD.SUB=VALUE`` sets a field of a nested config (Cassie's
-    ``reward.weights``), whose own checks run here; ``physics=NAME`` picks a named solver preset.
+    ``reward.weights``), whose own checks run here; ``FIELD=NAME`` picks a named value of a
+    nested config (``physics=fast4`` on the walkers, ``reward=turning`` on Cassie), which
+    later ``FIELD.SUB`` items then edit.
     Raises ValueError naming the valid fields or presets."""
     from rme_jax.config import _parser_for
 
@@ -154,10 +166,10 @@ def parse_env_sets(name: str, items: list[str]) -> dict[str, Any]:
                                  f"{', '.join(f.name for f in dataclasses.fields(current))}")
             out[key] = dataclasses.replace(current, **{sub: _parser_for(sub_hints[sub])(value)})
             continue
-        if key == "physics":
-            presets = physics_presets(name)
+        presets = named_configs(name, key)
+        if presets or key == "physics":  # a named value of a nested config
             if value not in presets:
-                raise ValueError(f"unknown physics preset {value!r} for {name}; valid: "
+                raise ValueError(f"unknown {key} preset {value!r} for {name}; valid: "
                                  f"{', '.join(presets) or '(none: this env has one setting)'}")
             out[key] = presets[value]
             continue

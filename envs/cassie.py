@@ -118,6 +118,18 @@ class RewardConfig:
             raise ValueError(f"reward weights must be {len(TERMS)} numbers summing to 1 ({TERMS})")
 
 
+# Named reward settings (`--env-set reward=NAME`). 'turning' is the reward under which the policy
+# of 2026-12-21 was fine-tuned to turn on command (benchmarks/RESULTS.md, "Cassie fine-tuned to
+# turn"): the yaw-rate and lateral-velocity weights doubled (from the foot terms and smoothness)
+# and both tracking kernels sharpened, so that not turning at 15 deg/s earns 17% of the yaw term
+# (35% by default). It has only been used to fine-tune a policy that walks, not from scratch.
+REWARD_PRESETS = {
+    "default": RewardConfig(),
+    "turning": RewardConfig(vel_scale=0.15, yaw_rate_scale=0.15,
+                            weights=(0.075, 0.075, 0.075, 0.075, 0.2, 0.1, 0.2, 0.1, 0.05, 0.05)),
+}
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass
 class RewardInputs:

@@ -98,3 +98,18 @@ def test_env_set_reaches_a_nested_config_and_its_checks():
     spec = driver.RunSpec(env="cassie", algo="ppo", algo_config=ppo.Config(), env_overrides=out)
     again = driver.RunSpec.from_json(json.loads(json.dumps(spec.to_json())))
     assert driver._env_overrides("cassie", again.env_overrides) == {"reward": want}
+
+
+def test_env_set_names_cassies_turning_reward_as_the_fine_tuned_run_used_it():
+    """`--env-set reward=turning` is the reward the 2026-12-21 fine-tuning ran under, as its
+    config.json (kept in benchmarks/results) recorded it field by field."""
+    from envs.cassie import RewardConfig
+    from rme_jax import driver
+
+    kept = json.load(open("benchmarks/results/ppo_cassie_ft_h200_20261221_config.json"))
+    recorded = driver._env_overrides("cassie", kept["env_overrides"])["reward"]
+    assert train._parse_env_sets("cassie", ["reward=turning"]) == {"reward": recorded}
+    assert recorded != RewardConfig() and train._parse_env_sets("cassie", ["reward=default"]) == {"reward": RewardConfig()}
+    edited = train._parse_env_sets("cassie", ["reward=turning", "reward.yaw_rate_scale=0.2"])["reward"]
+    assert edited == dataclasses.replace(recorded, yaw_rate_scale=0.2)
+    env_set_refused("cassie", "reward=sprint", "unknown reward preset 'sprint' for cassie; valid: default, turning")
