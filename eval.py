@@ -91,8 +91,9 @@ def _parser() -> argparse.ArgumentParser:
                         "under the default reward); file tag gets '-envdefault'")
     p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an env config field on top of --env-config (repeatable; as "
-                        "train.py's, a nested FIELD.SUB starts from the env's default nested config); "
-                        "file tag gets '-envset'. The observation layout must stay the trained one")
+                        "train.py's; a nested FIELD.SUB edits that config as --env-config has it, "
+                        "e.g. a fine-tuned run's reward); file tag gets '-envset'. The observation "
+                        "layout must stay the trained one")
     return p
 
 
@@ -171,8 +172,8 @@ def _env_overrides(args) -> dict | None:
     from rme_jax.runlog import latest_run_dir
 
     spec = driver.load_spec(args.run or latest_run_dir())
-    base = {} if args.env_config == "default" else dict(spec.env_overrides)
-    return {**base, **envs_lib.parse_env_sets(spec.env, args.env_set)}
+    base = {} if args.env_config == "default" else driver._env_overrides(spec.env, spec.env_overrides)
+    return {**base, **envs_lib.parse_env_sets(spec.env, args.env_set, base)}
 
 
 def _learned_imputer(args, run):

@@ -136,12 +136,13 @@ def named_configs(name: str, field: str) -> dict:
     return {}
 
 
-def parse_env_sets(name: str, items: list[str]) -> dict[str, Any]:
+def parse_env_sets(name: str, items: list[str], base: dict[str, Any] | None = None) -> dict[str, Any]:
     """``--env-set FIELD=VALUE`` items as overrides of env ``name``'s config (``make(name,
     **overrides)``). ``FIELD.SUB=VALUE`` sets a field of a nested config (Cassie's
     ``reward.weights``), whose own checks run here; ``FIELD=NAME`` picks a named value of a
     nested config (``physics=fast4`` on the walkers, ``reward=turning`` on Cassie), which
-    later ``FIELD.SUB`` items then edit.
+    later ``FIELD.SUB`` items then edit. A nested config is edited from its value in ``base``
+    (overrides already in force, e.g. a run's) where it has one, else from the default.
     Raises ValueError naming the valid fields or presets."""
     from rme_jax.config import _parser_for
 
@@ -157,7 +158,7 @@ def parse_env_sets(name: str, items: list[str]) -> dict[str, Any]:
             raise ValueError(f"unknown field {key!r} of {type(cfg).__name__}; valid: "
                              f"{', '.join(f.name for f in dataclasses.fields(cfg))}")
         if sub:
-            current = out.get(key, getattr(cfg, key))
+            current = out.get(key, (base or {}).get(key, getattr(cfg, key)))
             if not dataclasses.is_dataclass(current):
                 raise ValueError(f"{key!r} of {type(cfg).__name__} has no fields ({item!r})")
             sub_hints = typing.get_type_hints(type(current))

@@ -113,3 +113,8 @@ def test_env_set_names_cassies_turning_reward_as_the_fine_tuned_run_used_it():
     edited = train._parse_env_sets("cassie", ["reward=turning", "reward.yaw_rate_scale=0.2"])["reward"]
     assert edited == dataclasses.replace(recorded, yaw_rate_scale=0.2)
     env_set_refused("cassie", "reward=sprint", "unknown reward preset 'sprint' for cassie; valid: default, turning")
+    # edited from overrides already in force (eval.py --env-set on a fine-tuned run), not the default
+    import envs
+    on_top = envs.parse_env_sets("cassie", ["reward.yaw_rate_scale=0.2"], base={"reward": recorded})
+    assert on_top == {"reward": edited}
+    assert envs.parse_env_sets("cassie", ["reward.yaw_rate_scale=0.2"])["reward"] == RewardConfig(yaw_rate_scale=0.2)
