@@ -6,7 +6,7 @@ as the tests start), no failure unless ``--fail`` names sensors, and the mean he
 forward and lateral velocity and the yaw rate over the second half of the episode (after the
 start-up), next to what was commanded.
 
-    PYTHONPATH=. python benchmarks/cassie_command_tracking.py --run benchmarks/policies/ppo-cassie \\
+    PYTHONPATH=. python benchmarks/cassie_command_tracking.py --run benchmarks/policies/ppo-cassie-turn \\
         --seconds 24 --out results.json
 
 All commands run vmapped in one program (one world each; on a CPU keep them at 48 or fewer).

@@ -211,7 +211,7 @@ def test_env_config_scores_a_run_in_another_env_config(probe_run, tmp_path):
 
 
 def test_env_config_refuses_an_env_whose_observation_the_policy_cannot_read():
-    kept = "benchmarks/policies/ppo-cassie"  # in the tree: a Cassie policy observing (vx, yaw_rate)
+    kept = "benchmarks/policies/ppo-cassie-turn"  # in the tree: a Cassie policy observing (vx, yaw_rate)
     run = fe.load_run(kept, env_overrides=envs.parse_env_sets("cassie", ["reward.yaw_rate_scale=0.1"]))
     assert run.env.config.reward.yaw_rate_scale == 0.1 and run.spec.env_overrides["reward"].yaw_rate_scale == 0.1
     with pytest.raises(CheckpointError, match="observes sensors \\['command'\\] otherwise than .*\\(40 numbers, trained on 39\\): its policy cannot"):
