@@ -134,6 +134,8 @@ for item in "$@"; do
         --ppo-set update_epochs=4 --out "$OUT/encoder.json" ;;
     ppo|ppo-*)  # every train step also leaves $FINAL/STEP-run.tgz to resume from (resumable_run)
       train_step "$step" "$limit" walker-walk ppo ;;
+    cassie-throughput)  # before cassie-*, which would otherwise take it for a training run
+      timeout "$limit" python3 benchmarks/cassie_throughput.py --worlds ${CASSIE_WORLDS:-1024 4096 8192} --steps 200 --out "$OUT/cassie_throughput.json" ;;
     cassie|cassie-*)
       train_step "$step" "$limit" cassie ppo ;;
     tdmpc2|tdmpc2-*)
@@ -166,8 +168,6 @@ for item in "$@"; do
         $( [ -d $EVAL_RUN ] && echo --run $EVAL_RUN ) --out "$OUT/sweep_speed.json" ;;
     eval)
       timeout "$limit" python3 eval.py --run $EVAL_RUN --fail "none;each" --out-dir "$OUT/eval" ;;
-    cassie-throughput)
-      timeout "$limit" python3 benchmarks/cassie_throughput.py --worlds ${CASSIE_WORLDS:-1024 4096 8192} --steps 200 --out "$OUT/cassie_throughput.json" ;;
     *) echo "unknown step $step" ;;
   esac
   echo "=== $step rc=$? $(date +%T)"

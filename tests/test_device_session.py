@@ -27,3 +27,18 @@ def test_a_rest_limit_gets_what_is_left_of_the_call(tmp_path):
     printed = run_session(tmp_path, "nosuch:rest", CALL_SECONDS="20")
     assert "=== nosuch skipped: " in printed and "(limit" not in printed
     assert os.path.isfile(tmp_path / "out" / "results.tgz")  # the archive is still written
+
+
+def test_no_step_is_shadowed_by_an_earlier_pattern():
+    # 2026-12-22 06:16: `cassie-throughput` sat after `cassie|cassie-*)` and so ran as a Cassie
+    # training run named cassie-throughput (killed at its limit, no throughput measured)
+    import fnmatch
+    text = open(os.path.join(ROOT, "benchmarks", "device_session.sh")).read()
+    block = text[text.index("  case $step in"):]
+    block = block[:block.index("\n  esac")]
+    patterns = [m.group(1).split("|") for m in re.finditer(r"^    ([a-z0-9*|-]+)\)", block, re.M)]
+    assert len(patterns) >= 10 and any("cassie-throughput" in p for p in patterns)
+    for i, alts in enumerate(patterns):
+        for lit in (a for a in alts if "*" not in a):
+            earlier = [g for prev in patterns[:i] for g in prev if fnmatch.fnmatchcase(lit, g)]
+            assert not earlier, f"step {lit!r} is taken by the earlier pattern {earlier[0]!r}"
