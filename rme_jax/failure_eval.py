@@ -287,8 +287,11 @@ def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = N
                               f"the evaluated run is {run.spec.env!r}")
     log(f"imputer: collecting {episodes} episodes of {data_run.run_dir} under modality dropout")
     k_data, k_fit = jax.random.split(jax.random.PRNGKey(seed))
+    # (a CPU Cassie collects at most CPU_MAX_WORLDS episodes at a time: docs/cassie.md, section 5)
+    per_batch = evaluation.CPU_MAX_WORLDS.get(data_run.spec.env) if jax.default_backend() == "cpu" else None
     collect = imp.make_collector(data_run.env, data_run.agent, episodes,
-                                 dropout_p=getattr(data_run.spec.algo_config, "dropout_p", 0.5))
+                                 dropout_p=getattr(data_run.spec.algo_config, "dropout_p", 0.5),
+                                 per_batch=per_batch)
     data = jax.device_get(jax.jit(collect)(data_run.policy(0), k_data))
     imputer = imp.Imputer(run.env.layout, cfg)
     log(f"imputer: training {cfg.name}, learning rates {cfg.learning_rates}, {cfg.epochs} epochs")
@@ -319,5 +322,8 @@ def imputation_curves(run: LoadedRun, imputer, imputer_params, failures, setting
     if imputer is not None:
         params = {"policy": params, "imputer": imputer_params}
     masks = jnp.asarray(np.stack([m for _, m in named]))
-    out = jax.device_get(jax.jit(jax.vmap(curve, (None, 0, None)))(params, masks, settings.keys()[0]))
+    # failure rows in batches that keep a CPU Cassie within its safe world count (as the sweep)
+    per_batch = evaluation.cpu_masks_per_batch(run.spec.env, settings.episodes)
+    rows = jax.jit(lambda p, m, k: evaluation.map_rows(lambda row: curve(p, row, k), m, per_batch))
+    out = jax.device_get(rows(params, masks, settings.keys()[0]))
     return {n: {k: np.asarray(v[i]).tolist() for k, v in out.items()} for i, (n, _) in enumerate(named)}

@@ -136,12 +136,28 @@ class Rollouts:
 
 
 def make_collector(env, agent, num_episodes: int, episode_length: int | None = None,
-                   dropout_p: float = 0.5, dropout: bool = True, deterministic: bool = False):
+                   dropout_p: float = 0.5, dropout: bool = True, deterministic: bool = False,
+                   per_batch: int | None = None):
     """Build a pure ``collect(params, key) -> Rollouts`` of ``num_episodes`` whole episodes.
 
     Each episode draws a modality-dropout mask (as in training) that the policy acts under;
     actions are sampled (``deterministic=False``) as when the replay data was collected.
+
+    ``per_batch``: at most this many episodes step at once (a ``jax.lax.map`` over groups, each
+    collected as an unbatched call of that size with its own key from ``split(key, groups)``; the
+    last group's surplus episodes are dropped). A CPU Cassie needs it: more than about 48 vmapped
+    worlds deadlock XLA:CPU (docs/cassie.md, section 5). Without it, one group of all episodes.
     """
+    if per_batch is not None and per_batch < num_episodes:
+        groups = -(-num_episodes // per_batch)
+        one = make_collector(env, agent, per_batch, episode_length, dropout_p, dropout, deterministic)
+
+        def collect_batched(params, key) -> Rollouts:
+            out = jax.lax.map(lambda k: one(params, k), jax.random.split(key, groups))
+            return jax.tree_util.tree_map(
+                lambda x: x.reshape((groups * per_batch,) + x.shape[2:])[:num_episodes], out)
+
+        return collect_batched
     length = int(episode_length or env.config.episode_length)
     layout = env.layout
     reset, step = jax.vmap(env.reset), jax.vmap(env.step)

@@ -41,6 +41,26 @@ def probe_data():
     return env, jax.device_get(collect(None, jax.random.PRNGKey(0)))
 
 
+def test_a_batched_collector_is_unbatched_calls_of_its_groups():
+    """per_batch (a CPU Cassie's 48-world limit): groups of that size, each the unbatched
+    collector's output under its own key, the surplus of the last group dropped."""
+    env = envs.make("probe-reach")
+    key = jax.random.PRNGKey(3)
+    batched = jax.device_get(jax.jit(imp.make_collector(env, RandomAgent(), 10, per_batch=4))(None, key))
+    assert batched.obs.shape == (10, 20, 3) and batched.mask.shape == (10, env.layout.num_droppable)
+    assert batched.valid.shape == (10, 20)
+    one = jax.jit(imp.make_collector(env, RandomAgent(), 4))
+    groups = [jax.device_get(one(None, k)) for k in jax.random.split(key, 3)]
+    for field in ("obs", "valid", "mask"):
+        want = np.concatenate([getattr(g, field) for g in groups])[:10]
+        np.testing.assert_array_equal(getattr(batched, field), want)
+    # the groups differ from one another (their own keys), so none is a copy of the first
+    assert not np.array_equal(groups[0].obs, groups[1].obs)
+    # a per_batch of at least the episode count is the unbatched collector itself
+    whole = jax.jit(imp.make_collector(env, RandomAgent(), 4, per_batch=8))(None, key)
+    np.testing.assert_array_equal(jax.device_get(whole).obs, jax.device_get(one(None, key)).obs)
+
+
 def test_windows_repeat_the_first_observation_before_the_episode_start():
     obs = jnp.arange(2 * 4 * 1, dtype=jnp.float32).reshape(2, 4, 1)  # episode e, step t: 4e + t
     win, tgt = imp.gather_windows(obs, jnp.array([[0, 1], [1, 3]]), history=3)
