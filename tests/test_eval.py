@@ -376,10 +376,23 @@ def test_commandability_adapter_vmaps_the_cassie_tests(loaded, monkeypatch):
     table = fe.commandability_table(res)
     assert "forward (s)" in table and "| target |" in table
     # batched over failures (the CPU limit on vmapped Cassie worlds, here 4 = one row of 4
-    # seeds at a time): the same trials
+    # seeds at a time): the same trials. Counts and rates exactly; the float means to float32
+    # rounding, as the batched sweep (a clean-clone CI of 2026-12-22 saw max_drift_m_mean
+    # 0.54294437 batched against 0.54294443 vmapped: other shapes, other rounding)
     monkeypatch.setitem(evaluation.CPU_MAX_WORLDS, "cassie", 4)
     assert evaluation.cpu_masks_per_batch("cassie", 4) == 1
-    assert fe.commandability(cassie_like, failures, fe.EvalSettings(seeds=4))[0] == res
+    batched = fe.commandability(cassie_like, failures, fe.EvalSettings(seeds=4))[0]
+    assert batched.keys() == res.keys()
+    for test, rows in res.items():
+        assert batched[test].keys() == rows.keys()
+        for name, cell in rows.items():
+            got = batched[test][name]
+            assert got.keys() == cell.keys()
+            for field, want in cell.items():
+                if field in ("time_mean", "time_std", "progress_mean", "max_drift_m_mean") and want is not None:
+                    np.testing.assert_allclose(got[field], want, rtol=1e-6, atol=1e-6, err_msg=field)
+                else:  # the rates, the trial count, and a None time (no trial succeeded)
+                    assert got[field] == want, (test, name, field)
     assert fe.commandability(run, failures, fe.EvalSettings())[0] is None  # not cassie
     # a test whose command the env does not observe is skipped, and the note says why
     fake.TESTS = {"forward": None, "turn": None}
