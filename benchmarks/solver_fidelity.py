@@ -6,6 +6,11 @@ trained policy. Reports mean returns, their standard errors and Welch's t statis
 pair; |t| < 3 means no detectable change at this sample size.
 
   python benchmarks/solver_fidelity.py --episodes 1024 --run runs/<walker run> --out fid.json
+
+``--batch B`` runs the episodes as episodes / B compiled calls of B worlds each (the keys of
+batch i are ``split(key, episodes / B)[i]``, the same for every preset); the default on a CPU is
+32, where one vmap of hundreds of MJX worlds can deadlock XLA:CPU's thread pool
+(docs/cassie.md, section 5), and all episodes in one call elsewhere.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -25,7 +31,18 @@ from benchmarks.common import device_info, table, write  # noqa: E402
 from envs.walker import PHYSICS_PRESETS  # noqa: E402
 
 
-def open_loop_returns(env, episodes: int, steps: int, key) -> np.ndarray:
+def batch_keys(key, episodes: int, batch: int):
+    """The key of each batch of ``batch`` episodes: ``key`` itself when one batch holds them all."""
+    if batch <= 0 or episodes % batch:
+        raise ValueError(f"--batch {batch} must be positive and divide --episodes {episodes}")
+    n = episodes // batch
+    return [key] if n == 1 else list(jax.random.split(key, n))
+
+
+def open_loop_returns(env, episodes: int, steps: int, key, batch: int | None = None) -> np.ndarray:
+    batch = batch or episodes
+    episodes_all, episodes = episodes, batch
+
     def run(key):
         k_reset, k_act = jax.random.split(key)
         s = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
@@ -38,17 +55,21 @@ def open_loop_returns(env, episodes: int, steps: int, key) -> np.ndarray:
         _, r = jax.lax.scan(body, s, jax.random.split(k_act, steps))
         return r.sum(0)
 
-    return np.asarray(jax.jit(run)(key))
+    run = jax.jit(run)
+    return np.concatenate([np.asarray(run(k)) for k in batch_keys(key, episodes_all, batch)])
 
 
-def closed_loop_returns(env, run_dir: str, episodes: int, key) -> np.ndarray:
+def closed_loop_returns(env, run_dir: str, episodes: int, key, batch: int | None = None) -> np.ndarray:
     """Returns of the run's first trained policy acting in ``env`` (any physics preset)."""
     from rme_jax.evaluation import make_evaluator
     from rme_jax.failure_eval import load_run
 
+    batch = batch or episodes
     run = load_run(run_dir)  # the agent export or the full checkpoint, checked against config.json
-    evaluate = jax.jit(make_evaluator(env, run.agent, episodes))
-    return np.asarray(evaluate(run.policy(0), jnp.ones(env.layout.num_droppable), key)["return"])
+    evaluate = jax.jit(make_evaluator(env, run.agent, batch))
+    params, mask = run.policy(0), jnp.ones(env.layout.num_droppable)
+    return np.concatenate([np.asarray(evaluate(params, mask, k)["return"])
+                           for k in batch_keys(key, episodes, batch)])
 
 
 def welch_t(a, b) -> float:
@@ -63,16 +84,27 @@ def main():
     p.add_argument("--steps", type=int, default=1000, help="open-loop episode length")
     p.add_argument("--presets", default="reference,fast,fast4")
     p.add_argument("--run", default=None, help="run directory of a trained policy (closed loop)")
+    p.add_argument("--batch", type=int, default=None,
+                   help="episodes per compiled call (default: 32 on a CPU, all of them elsewhere)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
+    if args.batch is None:
+        args.batch = min(32, args.episodes) if jax.default_backend() == "cpu" else args.episodes
+    batch_keys(jax.random.PRNGKey(0), args.episodes, args.batch)  # refuse a bad --batch before compiling
     names = args.presets.split(",")
     key = jax.random.PRNGKey(0)
     rows, results = [], {}
+    seconds = {}
     for name in names:
         env = envs.make(args.env, physics=PHYSICS_PRESETS[name])
-        results[name] = {"open_loop": open_loop_returns(env, args.episodes, args.steps, key)}
+        t0 = time.perf_counter()
+        results[name] = {"open_loop": open_loop_returns(env, args.episodes, args.steps, key, args.batch)}
+        seconds[f"{name}/open_loop"] = time.perf_counter() - t0
         if args.run:
-            results[name]["policy"] = closed_loop_returns(env, args.run, args.episodes, key)
+            t0 = time.perf_counter()
+            results[name]["policy"] = closed_loop_returns(env, args.run, args.episodes, key, args.batch)
+            seconds[f"{name}/policy"] = time.perf_counter() - t0
+        print(name, {k: round(v, 1) for k, v in seconds.items() if k.startswith(name + "/")}, flush=True)
     for mode in results[names[0]]:
         ref = results[names[0]][mode]
         for name in names:
@@ -81,7 +113,7 @@ def main():
                          "std_err": float(r.std(ddof=1) / np.sqrt(len(r))),
                          "welch_t_vs_" + names[0]: welch_t(r, ref)})
     info = device_info()
-    write(args.out, {"info": info, "args": vars(args), "rows": rows})
+    write(args.out, {"info": info, "args": vars(args), "rows": rows, "seconds_with_compile": seconds})
     print(table(rows, list(rows[0])))
     print(info["device"])
 
