@@ -186,6 +186,9 @@ def reward_terms(x: RewardInputs, cfg: RewardConfig) -> dict:
 
 
 
+BIASED_ENCODERS = ("all", "motors", "joints")
+
+
 @dataclasses.dataclass(frozen=True)
 class RandomizationConfig:
     """Ranges of the stage-1 dynamics randomisation (uniform factors / offsets)."""
@@ -194,6 +197,13 @@ class RandomizationConfig:
     damping_scale: tuple[float, float] = (0.5, 1.5)
     friction_scale: tuple[float, float] = (0.6, 1.2)
     encoder_bias: float = 0.02  # rad, +-
+    # which encoders carry the bias: "all", "motors" (the 10 the PD loop and the policy read) or
+    # "joints" (the 4 shin/tarsus encoders, read by the policy only); the draw is the same
+    biased_encoders: str = "all"
+
+    def __post_init__(self):
+        if self.biased_encoders not in BIASED_ENCODERS:
+            raise ValueError(f"biased_encoders must be one of {BIASED_ENCODERS}, not {self.biased_encoders!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -237,6 +247,8 @@ def sample_dynamics(key: jax.Array, nbody: int, nv: int, cfg: RandomizationConfi
     mass = u(k_mass, (nbody,), cfg.mass_scale).at[0].set(1.0)
     damping = u(k_damp, (nv,), cfg.damping_scale).at[:6].set(1.0)  # the free joint has none
     bias = u(k_bias, (len(MOTOR_JOINTS) + len(ENCODER_JOINTS),), (-cfg.encoder_bias, cfg.encoder_bias))
+    on = {"all": (1.0, 1.0), "motors": (1.0, 0.0), "joints": (0.0, 1.0)}[cfg.biased_encoders]
+    bias = bias * np.repeat(on, [len(MOTOR_JOINTS), len(ENCODER_JOINTS)]).astype(np.float32)
     return dict(mass_scale=mass, damping_scale=damping,
                 friction_scale=u(k_fric, (), cfg.friction_scale), encoder_bias=bias)
 

@@ -367,6 +367,17 @@ def test_randomize_is_a_pure_function_of_the_key(env):
     np.testing.assert_allclose(np.asarray(total), np.asarray(models.body_mass).sum(-1), rtol=1e-6)
 
 
+def test_the_encoder_bias_can_be_put_on_the_motor_or_the_joint_encoders_alone():
+    key, n_motor = jax.random.PRNGKey(3), len(cassie.MOTOR_JOINTS)
+    bias = {b: np.asarray(cassie.sample_dynamics(key, 5, 8, cassie.RandomizationConfig(biased_encoders=b))
+                          ["encoder_bias"]) for b in cassie.BIASED_ENCODERS}
+    assert bias["all"].shape == (n_motor + len(cassie.ENCODER_JOINTS),) and (bias["all"] != 0).all()
+    np.testing.assert_array_equal(bias["motors"], np.r_[bias["all"][:n_motor], np.zeros(4)])
+    np.testing.assert_array_equal(bias["joints"], np.r_[np.zeros(n_motor), bias["all"][n_motor:]])
+    with pytest.raises(ValueError, match="biased_encoders must be one of"):
+        envs.parse_env_sets("cassie", ["randomization.biased_encoders=imu"])
+
+
 def test_stage_overrides_and_push_schedule():
     assert cassie.stage_overrides(2) == dict(randomize=True, push_force=30.0)
     env2 = envs.make("cassie", **cassie.stage_overrides(2), push_prob=1.0)
