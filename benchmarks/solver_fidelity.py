@@ -8,9 +8,8 @@ pair; |t| < 3 means no detectable change at this sample size.
   python benchmarks/solver_fidelity.py --episodes 1024 --run runs/<walker run> --out fid.json
 
 ``--batch B`` runs the episodes as episodes / B compiled calls of B worlds each (the keys of
-batch i are ``split(key, episodes / B)[i]``, the same for every preset); the default on a CPU is
-32, where one vmap of hundreds of MJX worlds can deadlock XLA:CPU's thread pool
-(docs/cassie.md, section 5), and all episodes in one call elsewhere.
+batch i are ``split(key, episodes / B)[i]``, the same for every preset), to bound one call's
+memory and time; by default all episodes run in one call.
 """
 
 from __future__ import annotations
@@ -41,14 +40,13 @@ def batch_keys(key, episodes: int, batch: int):
 
 def open_loop_returns(env, episodes: int, steps: int, key, batch: int | None = None) -> np.ndarray:
     batch = batch or episodes
-    episodes_all, episodes = episodes, batch
 
     def run(key):
         k_reset, k_act = jax.random.split(key)
-        s = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+        s = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
 
         def body(s, k):
-            a = jax.random.uniform(k, (episodes, env.action_size), minval=-1, maxval=1)
+            a = jax.random.uniform(k, (batch, env.action_size), minval=-1, maxval=1)
             s = jax.vmap(env.step)(s, a)
             return s, s.reward
 
@@ -56,7 +54,7 @@ def open_loop_returns(env, episodes: int, steps: int, key, batch: int | None = N
         return r.sum(0)
 
     run = jax.jit(run)
-    return np.concatenate([np.asarray(run(k)) for k in batch_keys(key, episodes_all, batch)])
+    return np.concatenate([np.asarray(run(k)) for k in batch_keys(key, episodes, batch)])
 
 
 def closed_loop_returns(env, run_dir: str, episodes: int, key, batch: int | None = None) -> np.ndarray:
@@ -84,12 +82,10 @@ def main():
     p.add_argument("--steps", type=int, default=1000, help="open-loop episode length")
     p.add_argument("--presets", default="reference,fast,fast4")
     p.add_argument("--run", default=None, help="run directory of a trained policy (closed loop)")
-    p.add_argument("--batch", type=int, default=None,
-                   help="episodes per compiled call (default: 32 on a CPU, all of them elsewhere)")
+    p.add_argument("--batch", type=int, default=None, help="episodes per compiled call (default: all)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    if args.batch is None:
-        args.batch = min(32, args.episodes) if jax.default_backend() == "cpu" else args.episodes
+    args.batch = args.batch or args.episodes
     batch_keys(jax.random.PRNGKey(0), args.episodes, args.batch)  # refuse a bad --batch before compiling
     names = args.presets.split(",")
     key = jax.random.PRNGKey(0)

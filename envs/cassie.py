@@ -247,8 +247,10 @@ def sample_dynamics(key: jax.Array, nbody: int, nv: int, cfg: RandomizationConfi
     mass = u(k_mass, (nbody,), cfg.mass_scale).at[0].set(1.0)
     damping = u(k_damp, (nv,), cfg.damping_scale).at[:6].set(1.0)  # the free joint has none
     bias = u(k_bias, (len(MOTOR_JOINTS) + len(ENCODER_JOINTS),), (-cfg.encoder_bias, cfg.encoder_bias))
-    on = {"all": (1.0, 1.0), "motors": (1.0, 0.0), "joints": (0.0, 1.0)}[cfg.biased_encoders]
-    bias = bias * np.repeat(on, [len(MOTOR_JOINTS), len(ENCODER_JOINTS)]).astype(np.float32)
+    if cfg.biased_encoders == "motors":
+        bias = bias.at[len(MOTOR_JOINTS):].set(0.0)
+    elif cfg.biased_encoders == "joints":
+        bias = bias.at[:len(MOTOR_JOINTS)].set(0.0)
     return dict(mass_scale=mass, damping_scale=damping,
                 friction_scale=u(k_fric, (), cfg.friction_scale), encoder_bias=bias)
 
