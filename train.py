@@ -64,6 +64,9 @@ def _base_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--devices", type=int, default=1,
                    help="shard the env batch over this many local devices (0: all)")
+    p.add_argument("--unsafe-cpu-worlds", action="store_true",
+                   help="run a Cassie config of more than 48 vmapped worlds on a CPU anyway (it can "
+                        "deadlock XLA:CPU: docs/cassie.md, section 5)")
     return p
 
 
@@ -186,6 +189,29 @@ def _check_stop_at_return(args, spec) -> None:
         raise SystemExit("--stop-at-return needs evaluations during training (--eval-envs > 0)")
 
 
+def _check_cpu_worlds(args, spec) -> None:
+    """Refuse, with the way out, a CPU run whose vmapped env batch can hang XLA:CPU (more than
+    ``evaluation.CPU_MAX_WORLDS`` worlds of that env: docs/cassie.md, section 5), instead of
+    starting a process that stalls silently after compiling."""
+    from rme_jax.evaluation import CPU_MAX_WORLDS
+    limit = CPU_MAX_WORLDS.get(spec.env)
+    if limit is None or args.unsafe_cpu_worlds:
+        return
+    import jax
+    if jax.default_backend() != "cpu":
+        return
+    cfg = spec.algo_config
+    over = [f"{flag} {n} x {spec.num_seeds} seed(s) = {n * spec.num_seeds}"
+            for flag, n in (("--num-envs", getattr(cfg, "num_envs", 0)),
+                            ("--eval-envs", getattr(cfg, "eval_envs", 0)))
+            if n * spec.num_seeds > limit]
+    if over:
+        raise SystemExit(f"{'; '.join(over)} vmapped {spec.env} worlds: more than {limit} can "
+                         f"deadlock XLA:CPU (docs/cassie.md, section 5). Use fewer (--preset cpu "
+                         f"has 32 envs and 8 evaluation episodes), a GPU, or --unsafe-cpu-worlds "
+                         f"to run it anyway")
+
+
 def _setup(argv):
     base, _ = _base_parser().parse_known_args(argv)
     if base.resume and not _given(argv, "--algo") and os.path.exists(os.path.join(base.resume, "config.json")):
@@ -222,6 +248,7 @@ def _setup(argv):
         if _given(argv, "--checkpoint-every"):
             spec = dataclasses.replace(spec, checkpoint_every=args.checkpoint_every)
         _check_stop_at_return(args, spec)
+        _check_cpu_worlds(args, spec)
         run_dir = args.resume
     else:
         cfg = config_lib.apply_overrides(_pick_preset(algo_mod, args.env, args.preset), overrides)
@@ -231,6 +258,7 @@ def _setup(argv):
                               checkpoint_every=args.checkpoint_every,
                               init_from=_init_from(args))
         _check_stop_at_return(args, spec)
+        _check_cpu_worlds(args, spec)
         run_dir = args.run_dir or new_run_dir(args.env, args.algo, cfg.encoder.kind)
         os.makedirs(run_dir, exist_ok=True)
     return spec, run_dir, args

@@ -147,6 +147,27 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
     assert before == {f: os.path.getmtime(os.path.join(run, f)) for f in before}
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the limit is a CPU one")
+def test_a_cpu_cassie_batch_that_can_deadlock_is_refused_before_anything_is_written(tmp_path):
+    # more than 48 vmapped Cassie worlds can hang XLA:CPU silently (docs/cassie.md, section 5)
+    with pytest.raises(SystemExit, match=r"--num-envs 64 x 1 seed\(s\) = 64 vmapped cassie worlds: "
+                                         r"more than 48 .*docs/cassie.md"):
+        train._setup(["--env", "cassie", "--preset", "cpu", "--num-envs", "64", "--run-dir", str(tmp_path / "a")])
+    assert not os.path.exists(tmp_path / "a")
+    # seeds are vmapped too: 8 seeds of the CPU preset's 8 evaluation episodes are 64 worlds
+    with pytest.raises(SystemExit, match=r"--eval-envs 8 x 8 seed\(s\) = 64"):
+        train._setup(["--env", "cassie", "--preset", "cpu", "--num-seeds", "8", "--run-dir", str(tmp_path / "b")])
+    spec, _, _ = train._setup(["--env", "cassie", "--preset", "cpu", "--run-dir", str(tmp_path / "c")])
+    assert (spec.algo_config.num_envs, spec.algo_config.eval_envs) == (32, 8)  # the preset passes
+    spec, _, _ = train._setup(["--env", "cassie", "--preset", "cpu", "--num-envs", "64", "--unsafe-cpu-worlds",
+                               "--run-dir", str(tmp_path / "d")])
+    assert spec.algo_config.num_envs == 64
+    # other envs have no such limit
+    spec, _, _ = train._setup(["--env", "walker-walk", "--preset", "cpu", "--num-envs", "64",
+                               "--run-dir", str(tmp_path / "e")])
+    assert spec.algo_config.num_envs == 64
+
+
 def test_walker_run_resumed_equals_uninterrupted(tmp_path):
     """A tiny MJX walker run: finite metrics, checkpoints, and resume == uninterrupted."""
     cfg = tiny_ppo(num_envs=4, unroll_length=5, iterations=2, chunk_iterations=1)
