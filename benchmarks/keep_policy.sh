@@ -17,6 +17,9 @@
 #   `bash benchmarks/fetch_policy.sh NAME` puts one back in a fresh checkout.
 #   (Until 2026-12-21 they were kept on a side branch, kept-policies, which a new checkout holding
 #   main alone did not have: the policies kept there after 10:16 that day were lost with it.)
+# - gpu-*: a GPU policy kept the same way, in history and out of the tree (since 2026-12-22: a
+#   4.6 MB Cassie policy in the tree would leave no room beside .whl for a 9.9 MB Cassie export
+#   carried to resume); ignored in the tree as /benchmarks/policies/gpu-*/.
 # - anything else (the GPU policies, which the device's `tables` step evaluates in its own tree):
 #   left in the working tree for the usual `git add benchmarks/policies/NAME` and commit.
 #
@@ -110,7 +113,7 @@ if [ "$mode" = resumable ]; then
   exit 0
 fi
 case "$name" in
-  cpu-*)
+  cpu-*|gpu-*)
     [ -z "$(commits_of "$name")" ] || { echo "$name is already kept; fetch it with benchmarks/fetch_policy.sh" >&2; exit 1; } ;;
 esac
 mkdir -p "$dst"
@@ -119,7 +122,7 @@ for f in config.json summary.json metrics.jsonl agent best "$src"/imputer_*; do
 done
 du -sh "$dst"
 case "$name" in
-  cpu-*)
+  cpu-*|gpu-*)
     keep_in_history "keep policy $name (from $src)" "policy from $src" "$rel" ;;
   *)
     echo "now: git add $dst && git commit" ;;

@@ -42,7 +42,7 @@ def repo(tmp_path):
     (r / "benchmarks").mkdir(parents=True)
     for s in ("keep_policy.sh", "fetch_policy.sh"):
         shutil.copy(os.path.join(ROOT, "benchmarks", s), r / "benchmarks" / s)
-    (r / ".gitignore").write_text("runs/\n/benchmarks/policies/cpu-*/\n")
+    (r / ".gitignore").write_text("runs/\n/benchmarks/policies/cpu-*/\n/benchmarks/policies/gpu-*/\n")
     (r / "notes.txt").write_text("a\n")
     sh(r, "git", "init", "-q", "-b", "main")
     sh(r, "git", "add", ".")
@@ -152,6 +152,24 @@ def test_bad_names_and_non_cpu_policies(repo):
     assert "git add" in out.stdout
     assert sh(repo, "git", "status", "--porcelain").stdout.split() == ["??", "benchmarks/policies/ppo-preset/"]
     assert sh(repo, "bash", "benchmarks/fetch_policy.sh", "--list").stdout.split() == ["cpu-walker-x"]
+
+
+def test_a_gpu_policy_named_gpu_is_kept_in_history_out_of_the_tree_too(repo):
+    out = sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "gpu-cassie-x")
+    assert "kept in history" in out.stdout
+    kept = repo / "benchmarks" / "policies" / "gpu-cassie-x"
+    want = tree_files(kept)
+    assert set(want) == {"config.json", "agent/7/state", "imputer_mlp-h10-data-a/params.msgpack"}
+    assert head_tree(repo) == [".gitignore", "benchmarks/fetch_policy.sh", "benchmarks/keep_policy.sh", KEPT, "notes.txt"]
+    assert sh(repo, "git", "status", "--porcelain").stdout == ""  # the working copy is ignored
+    (name, commit, what), = kept_lines(repo)
+    assert name == "gpu-cassie-x" and what == "policy from runs/x"
+    shutil.rmtree(kept)
+    assert "fetched" in sh(repo, "bash", "benchmarks/fetch_policy.sh", "gpu-cassie-x").stdout
+    assert tree_files(kept) == want
+    shutil.rmtree(kept)
+    again = sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/x", "gpu-cassie-x", ok=False)
+    assert again.returncode == 1 and "already kept" in again.stderr
 
 
 def test_imputers_fitted_later_join_a_kept_policy(repo):
