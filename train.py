@@ -29,7 +29,7 @@ import threading
 
 import envs as envs_lib
 from rme_jax import config as config_lib
-from rme_jax import driver
+from rme_jax import driver, evaluation
 from rme_jax.runlog import new_run_dir
 
 def _base_parser() -> argparse.ArgumentParser:
@@ -191,14 +191,10 @@ def _check_stop_at_return(args, spec) -> None:
 
 def _check_cpu_worlds(args, spec) -> None:
     """Refuse, with the way out, a CPU run whose vmapped env batch can hang XLA:CPU (more than
-    ``evaluation.CPU_MAX_WORLDS`` worlds of that env: docs/cassie.md, section 5), instead of
+    ``evaluation.cpu_world_limit`` worlds of that env: docs/cassie.md, section 5), instead of
     starting a process that stalls silently after compiling."""
-    from rme_jax.evaluation import CPU_MAX_WORLDS
-    limit = CPU_MAX_WORLDS.get(spec.env)
+    limit = evaluation.cpu_world_limit(spec.env)
     if limit is None or args.unsafe_cpu_worlds:
-        return
-    import jax
-    if jax.default_backend() != "cpu":
         return
     cfg = spec.algo_config
     over = [f"{flag} {n} x {spec.num_seeds} seed(s) = {n * spec.num_seeds}"

@@ -152,14 +152,20 @@ def map_rows(f, rows, per_batch: int | None = None):
 CPU_MAX_WORLDS = {"cassie": 48}
 
 
+def cpu_world_limit(env_name: str, backend: str | None = None) -> int | None:
+    """The most worlds of ``env_name`` one vmapped program may hold on this backend (default: JAX's
+    default backend); None where no limit applies (other envs, GPUs)."""
+    return CPU_MAX_WORLDS.get(env_name) if (backend or jax.default_backend()) == "cpu" else None
+
+
 def cpu_masks_per_batch(env_name: str, worlds_per_mask: int, backend: str | None = None) -> int | None:
     """Failure rows per batch that keep a CPU sweep of ``env_name`` within its safe world count
     (``worlds_per_mask`` = seeds x episodes); None where no limit applies (other envs, GPUs).
 
     Raises ValueError when even one row has more worlds than the limit (fewer episodes or seeds
     per call, then)."""
-    limit = CPU_MAX_WORLDS.get(env_name)
-    if limit is None or (backend or jax.default_backend()) != "cpu":
+    limit = cpu_world_limit(env_name, backend)
+    if limit is None:
         return None
     if worlds_per_mask > limit:
         raise ValueError(f"{worlds_per_mask} worlds per failure (seeds x episodes) can hang a CPU "

@@ -288,7 +288,7 @@ def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = N
     log(f"imputer: collecting {episodes} episodes of {data_run.run_dir} under modality dropout")
     k_data, k_fit = jax.random.split(jax.random.PRNGKey(seed))
     # (a CPU Cassie collects at most CPU_MAX_WORLDS episodes at a time: docs/cassie.md, section 5)
-    per_batch = evaluation.CPU_MAX_WORLDS.get(data_run.spec.env) if jax.default_backend() == "cpu" else None
+    per_batch = evaluation.cpu_world_limit(data_run.spec.env)
     collect = imp.make_collector(data_run.env, data_run.agent, episodes,
                                  dropout_p=getattr(data_run.spec.algo_config, "dropout_p", 0.5),
                                  per_batch=per_batch)

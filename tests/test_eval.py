@@ -322,6 +322,9 @@ def test_a_sweep_batched_over_failures_equals_the_vmapped_one(loaded):
 
 
 def test_cpu_masks_per_batch_keeps_a_cassie_sweep_within_its_world_limit():
+    assert evaluation.cpu_world_limit("cassie", backend="cpu") == 48
+    assert evaluation.cpu_world_limit("cassie", backend="gpu") is None
+    assert evaluation.cpu_world_limit("walker-walk", backend="cpu") is None
     assert evaluation.cpu_masks_per_batch("walker-walk", 1000, backend="cpu") is None
     assert evaluation.cpu_masks_per_batch("cassie", 1000, backend="gpu") is None
     assert evaluation.cpu_masks_per_batch("cassie", 30, backend="cpu") == 1
