@@ -97,6 +97,9 @@ train_step() {
       --max-minutes $mins --run-dir $RUNS/$step ${!var:-}
   fi
   local rc=$?
+  if [ -n "${JAX_CACHE:-}" ]; then  # which chunk programs the cache holds: a new name = a miss
+    echo "compilation cache after $step: $(ls "$JAX_COMPILATION_CACHE_DIR" | grep -o '^jit_run_chunk-[0-9a-f]\{12\}' | tr '\n' ' ')"
+  fi
   copy_run "$step" $RUNS/$step
   resumable_run "$step" $RUNS/$step
   return $rc

@@ -141,10 +141,22 @@ class MjxEnv(Env):
     def control_dt(self) -> float:
         raise NotImplementedError
 
-    def reset(self, rng: jax.Array) -> State:
-        data, obs, info = self._reset(rng)
-        info = dict(info, t=jnp.zeros((), jnp.int32), truncation=jnp.zeros(()),
-                    nan=jnp.zeros(()))
+    def runtime_params(self) -> dict[str, Any]:
+        """The task's numeric settings that enter its programs as data, not as constants.
+
+        ``reset(rng, params)`` stores them in ``info['env_params']`` and every step reads them
+        there, so settings such as reward weights change nothing in the compiled program: a
+        fine-tune under another reward (``train.py --init-from ... --env-set reward=...``)
+        reuses the persistent compilation cache of the run it starts from. Default: none.
+        """
+        return {}
+
+    def reset(self, rng: jax.Array, params: dict[str, Any] | None = None) -> State:
+        """``params``: a ``runtime_params()``-shaped pytree (None: this env's config)."""
+        params = self.runtime_params() if params is None else params
+        data, obs, info = self._reset(rng, params)
+        info = dict(info, env_params=jax.tree.map(jnp.asarray, params),
+                    t=jnp.zeros((), jnp.int32), truncation=jnp.zeros(()), nan=jnp.zeros(()))
         metrics = {k: jnp.zeros(()) for k in self.metric_names}
         return State(data, obs, jnp.zeros(()), jnp.zeros(()), metrics, info)
 
@@ -181,7 +193,7 @@ class MjxEnv(Env):
     # --- what a task supplies ----------------------------------------------------------------
     metric_names: tuple[str, ...] = ()
 
-    def _reset(self, rng: jax.Array) -> tuple[mjx.Data, jax.Array, dict[str, Any]]:
+    def _reset(self, rng: jax.Array, params: dict[str, Any]) -> tuple[mjx.Data, jax.Array, dict[str, Any]]:
         raise NotImplementedError
 
     def _control_step(self, data: mjx.Data, action: jax.Array, info: dict[str, Any]):

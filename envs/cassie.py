@@ -158,30 +158,39 @@ def swing_indicator(phase, swing_ratio: float, std: float):
     return jax.scipy.stats.norm.cdf((d + half) / std) - jax.scipy.stats.norm.cdf((d - half) / std)
 
 
-def reward_terms(x: RewardInputs, cfg: RewardConfig) -> dict:
+def reward_params(cfg: RewardConfig) -> dict:
+    """``cfg`` as float32 arrays (the form ``reward_terms`` reads inside a program)."""
+    return {f.name: np.asarray(getattr(cfg, f.name), np.float32) for f in dataclasses.fields(cfg)}
+
+
+def reward_terms(x: RewardInputs, cfg) -> dict:
     """Each term in [0, 1] under 'TERMS' names plus their weighted sum under 'reward'.
+
+    ``cfg``: a RewardConfig, or its ``reward_params`` arrays (traced: what the env's step passes).
 
     Per foot, with s = swing indicator: frc = s * exp(-(F/Fs)^2) + (1 - s) * (1 - exp(-(F/Fs)^2))
     (no load in swing, load in stance) and spd = (1 - s) * exp(-(v/vs)^2) + s * (1 - exp(-(v/vs)^2))
     (still in stance, moving in swing). Tracking terms are exp(-|error| / scale); orientation is
     exp(-(1 - cos tilt) / scale); smoothness is exp(-mean square / scale).
     """
+    if isinstance(cfg, RewardConfig):
+        cfg = reward_params(cfg)
     phases = jnp.stack([x.phase, jnp.mod(x.phase + 0.5, 1.0)])
-    swing = swing_indicator(phases, cfg.swing_ratio, cfg.phase_std)
-    unloaded = jnp.exp(-(x.foot_force / cfg.force_scale) ** 2)
-    still = jnp.exp(-(x.foot_speed / cfg.speed_scale) ** 2)
+    swing = swing_indicator(phases, cfg["swing_ratio"], cfg["phase_std"])
+    unloaded = jnp.exp(-(x.foot_force / cfg["force_scale"]) ** 2)
+    still = jnp.exp(-(x.foot_speed / cfg["speed_scale"]) ** 2)
     frc = swing * unloaded + (1 - swing) * (1 - unloaded)
     spd = (1 - swing) * still + swing * (1 - still)
     terms = dict(
         frc_left=frc[0], frc_right=frc[1], spd_left=spd[0], spd_right=spd[1],
-        vx=jnp.exp(-jnp.abs(x.vel_heading[0] - x.command[0]) / cfg.vel_scale),
-        vy=jnp.exp(-jnp.abs(x.vel_heading[1] - x.command[1]) / cfg.vel_scale),
-        yaw_rate=jnp.exp(-jnp.abs(x.yaw_rate - x.command[2]) / cfg.yaw_rate_scale),
-        orientation=jnp.exp(-(1 - x.up_z) / cfg.tilt_scale),
-        action_rate=jnp.exp(-jnp.mean((x.action - x.prev_action) ** 2) / cfg.action_rate_scale),
-        torque=jnp.exp(-jnp.mean(x.torque_ratio ** 2) / cfg.torque_scale),
+        vx=jnp.exp(-jnp.abs(x.vel_heading[0] - x.command[0]) / cfg["vel_scale"]),
+        vy=jnp.exp(-jnp.abs(x.vel_heading[1] - x.command[1]) / cfg["vel_scale"]),
+        yaw_rate=jnp.exp(-jnp.abs(x.yaw_rate - x.command[2]) / cfg["yaw_rate_scale"]),
+        orientation=jnp.exp(-(1 - x.up_z) / cfg["tilt_scale"]),
+        action_rate=jnp.exp(-jnp.mean((x.action - x.prev_action) ** 2) / cfg["action_rate_scale"]),
+        torque=jnp.exp(-jnp.mean(x.torque_ratio ** 2) / cfg["torque_scale"]),
     )
-    terms["reward"] = sum(w * terms[t] for w, t in zip(cfg.weights, TERMS))
+    terms["reward"] = sum(cfg["weights"][i] * terms[t] for i, t in enumerate(TERMS))
     return terms
 
 
@@ -393,14 +402,24 @@ class Cassie(MjxEnv):
         return self._stand
 
     # --- randomness ----------------------------------------------------------------------------
-    def sample_command(self, key: jax.Array) -> jax.Array:
-        """[3] (vx, vy, yaw_rate); entries not in config.commands are 0."""
+    def runtime_params(self) -> dict:
+        """The reward and the command distribution, as data (see MjxEnv.runtime_params): the
+        two-step Cassie recipe's fine-tune changes only these, so it runs the program (and the
+        persistent compilation cache) of the run it starts from."""
         c = self.config
+        ranges = np.array([c.vx_range, c.vy_range, c.yaw_rate_range], np.float32)  # [3, (lo, hi)]
+        return {"reward": reward_params(c.reward), "command_range": ranges,
+                "zero_command_prob": np.float32(c.zero_command_prob),
+                "command_resample_prob": np.float32(c.command_resample_prob)}
+
+    def sample_command(self, key: jax.Array, params: dict | None = None) -> jax.Array:
+        """[3] (vx, vy, yaw_rate); entries not in config.commands are 0. ``params``: the
+        episode's ``info['env_params']`` (None: this env's config)."""
+        p = self.runtime_params() if params is None else params
         k_u, k_zero = jax.random.split(key)
-        lo = jnp.array([c.vx_range[0], c.vy_range[0], c.yaw_rate_range[0]])
-        hi = jnp.array([c.vx_range[1], c.vy_range[1], c.yaw_rate_range[1]])
-        cmd = jax.random.uniform(k_u, (3,), minval=lo, maxval=hi)
-        keep = ~jax.random.bernoulli(k_zero, c.zero_command_prob, (3,))
+        rng = jnp.asarray(p["command_range"])
+        cmd = jax.random.uniform(k_u, (3,), minval=rng[:, 0], maxval=rng[:, 1])
+        keep = ~jax.random.bernoulli(k_zero, p["zero_command_prob"], (3,))
         active = np.isin(np.arange(3), self.command_index)
         return jnp.where(keep & active, cmd, 0.0)
 
@@ -417,20 +436,24 @@ class Cassie(MjxEnv):
         return apply_dynamics(self.mjx_model, info)
 
     # --- brax Env hooks ----------------------------------------------------------------------
-    def _reset(self, rng):
-        return self.reset_with(rng)
+    def _reset(self, rng, params=None):
+        return self.reset_with(rng, params=params)
 
     def reset_with(self, rng: jax.Array, command: jax.Array | None = None, yaw=None, phase=None,
-                   evaluation: bool = False, perturb: bool = False):
+                   evaluation: bool = False, perturb: bool = False, params: dict | None = None):
         """Reset at the home pose; ``None`` arguments are drawn from ``rng``.
 
         ``evaluation`` (static) gives a test episode: nominal dynamics, no velocity noise, no
         pushes, and the command held for the whole episode. ``perturb`` (static, with
         ``evaluation``) keeps the training reset's pelvis velocity noise and per-episode dynamics
-        (randomised where ``config.randomize``) in the test episode. Returns (data, obs, info).
+        (randomised where ``config.randomize``) in the test episode. ``params``: the
+        ``runtime_params()`` the episode runs under (None: this env's config), kept in
+        ``info['env_params']``. Returns (data, obs, info).
         """
+        params = jax.tree.map(jnp.asarray, self.runtime_params() if params is None else params)
         k_cmd, k_yaw, k_phase, k_vel, k_dyn = jax.random.split(rng, 5)
-        command = self.sample_command(k_cmd) if command is None else jnp.asarray(command, jnp.float32)
+        command = (self.sample_command(k_cmd, params) if command is None
+                   else jnp.asarray(command, jnp.float32))
         yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi) if yaw is None else yaw
         phase = jax.random.uniform(k_phase, ()) if phase is None else jnp.asarray(phase, jnp.float32)
         qpos = jnp.asarray(self.home_qpos)
@@ -444,7 +467,7 @@ class Cassie(MjxEnv):
             rng=rng, steps=jnp.zeros((), jnp.int32), phase=phase, command=command,
             command_fixed=jnp.asarray(float(evaluation)), pushes=jnp.asarray(float(not evaluation)),
             last_action=jnp.zeros(self.action_size), push_force=jnp.zeros(3),
-            push_left=jnp.zeros((), jnp.int32), **dynamics)
+            push_left=jnp.zeros((), jnp.int32), env_params=params, **dynamics)
         model = self.model_for(info)
         data = mjx.make_data(model).replace(qpos=qpos, qvel=qvel)
         # Kinematics only (site positions for evaluation): the first step runs the full forward
@@ -465,7 +488,7 @@ class Cassie(MjxEnv):
         return State(data, obs, jnp.zeros(()), jnp.zeros(()), metrics, info)
 
     def _control_step(self, data, action, info):
-        c = self.config
+        p = info["env_params"]  # reward and commands as data (runtime_params)
         model = self.model_for(info)
         prev_action = info["last_action"]
         key = jax.random.fold_in(info["rng"], info["steps"])
@@ -482,14 +505,14 @@ class Cassie(MjxEnv):
         bias = info["encoder_bias"][:10]
         data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: self.pd_step(model, d, target, bias), data)
 
-        resample = jax.random.bernoulli(k_resample, c.command_resample_prob) & (info["command_fixed"] == 0)
-        command = jnp.where(resample, self.sample_command(k_cmd), info["command"])
-        phase = jnp.mod(info["phase"] + CONTROL_DT / c.reward.gait_period, 1.0)
+        resample = jax.random.bernoulli(k_resample, p["command_resample_prob"]) & (info["command_fixed"] == 0)
+        command = jnp.where(resample, self.sample_command(k_cmd, p), info["command"])
+        phase = jnp.mod(info["phase"] + CONTROL_DT / p["reward"]["gait_period"], 1.0)
         info = dict(info, steps=info["steps"] + 1, phase=phase, command=command, last_action=action,
                     push_force=jnp.where(push_left > 0, push_force, 0.0), push_left=push_left)
 
         signals = self.reward_inputs(data, action, prev_action, info)
-        terms = reward_terms(signals, c.reward)
+        terms = reward_terms(signals, p["reward"])
         metrics = {f"reward/{t}": terms[t] for t in TERMS}
         metrics.update(vel_x=signals.vel_heading[0], vel_y=signals.vel_heading[1],
                        yaw_rate=signals.yaw_rate, pelvis_height=data.qpos[2],

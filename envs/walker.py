@@ -136,7 +136,7 @@ class Walker(MjxEnv):
         u = jax.random.uniform(rng, (self.mj_model.nq,), minval=self._qpos_lo, maxval=self._qpos_hi)
         return u * self._randomised
 
-    def _reset(self, rng):
+    def _reset(self, rng, params=None):  # no runtime params
         qpos = self.initial_qpos(rng)
         data = mjx.make_data(self.mjx_model)
         data = data.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))

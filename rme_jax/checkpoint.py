@@ -23,6 +23,10 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, unreadable, or belongs to another env / network."""
 
 
+class SignatureMismatch(CheckpointError):
+    """The checkpoint holds a state of another structure (network, config or code version)."""
+
+
 def tree_signature(tree) -> list[str]:
     """'path: shape dtype' for every leaf: two states restore into each other iff equal."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
@@ -81,7 +85,7 @@ class Checkpointer:
             diffs = [f"  saved {a!r} vs expected {b!r}" for a, b in zip(saved, sig) if a != b]
             if len(saved) != len(sig):
                 diffs.insert(0, f"  {len(saved)} arrays saved vs {len(sig)} expected")
-            raise CheckpointError(
+            raise SignatureMismatch(
                 f"checkpoint {self._path(step)} does not match this network/config:\n"
                 + "\n".join(diffs[:8]))
         abstract = jax.tree.map(_restore_target, _payload(like))

@@ -26,7 +26,7 @@ import numpy as np
 
 import envs as envs_lib
 from rme_jax import config as config_lib
-from rme_jax.checkpoint import CheckpointError, Checkpointer
+from rme_jax.checkpoint import CheckpointError, Checkpointer, SignatureMismatch
 from rme_jax.evaluation import make_evaluator
 from rme_jax import sharding
 from rme_jax.runlog import MetricsLog, RunLogError, read_json, write_json_atomic  # noqa: F401
@@ -352,7 +352,20 @@ def _restore(stores: _Stores, init, keys, resume_step, meta_base, shardings,
         log(f"resumed from {portable.directory} (no full checkpoint here): "
             f"the {', '.join(stores.transient)} state starts afresh")
     else:
-        state, meta = stores.ckpt.restore(like, resume_step, expect=expect)
+        try:
+            state, meta = stores.ckpt.restore(like, resume_step, expect=expect)
+        except SignatureMismatch:
+            # e.g. a full checkpoint of an earlier version whose episode state had other fields
+            # (Cassie's env_params, 2026-12-22): the portable export of the same iteration, if
+            # kept, resumes it with fresh episodes; where the rest differs too, it raises
+            step = stores.ckpt.resolve_step(resume_step)
+            if portable is None or step not in portable.steps():
+                raise
+            part, meta = portable.restore(_portable(like, stores.transient), step, expect=expect)
+            state = init(keys).replace(**part)
+            log(f"the full checkpoint of iteration {step} does not match this version's "
+                f"{', '.join(stores.transient)} state; resumed from {portable.directory}, "
+                "whose episodes start afresh")
     # Restored arrays are committed to a device; a fresh state is not. Re-place them as a
     # fresh state is placed, so resuming runs the very same compiled program (and its cache).
     state = _place(state, shardings)
@@ -369,11 +382,16 @@ def _restore(stores: _Stores, init, keys, resume_step, meta_base, shardings,
     return state, float(meta.get("elapsed_s", 0.0)), iteration
 
 
-def _compile_chunk(trainer, state, n: int, shardings):
-    """``n`` iterations of every seed as one program, compiled before its first call (so that
-    the compile is kept out of the chunk's duration); the state argument is donated."""
+def _chunk_program(trainer, n: int, shardings):
+    """``n`` iterations of every seed as one jitted program; the state argument is donated."""
     return jax.jit(jax.vmap(functools.partial(trainer.run_chunk, num_iterations=n)), donate_argnums=0,
-                   out_shardings=None if shardings is None else (shardings, None)).lower(state).compile()
+                   out_shardings=None if shardings is None else (shardings, None))
+
+
+def _compile_chunk(trainer, state, n: int, shardings):
+    """``_chunk_program``, compiled before its first call (so that the compile is kept out of the
+    chunk's duration)."""
+    return _chunk_program(trainer, n, shardings).lower(state).compile()
 
 
 def _refuse_non_finite(metrics, run_dir: str, iteration: int, n: int, steps_per_it: int,
@@ -484,10 +502,20 @@ def _place(state, shardings):
     return jax.tree.map(jnp.asarray, state)
 
 
+def _env_params(env):
+    """The env's runtime params (envs.base.MjxEnv.runtime_params; None where it has none)."""
+    get = getattr(env, "runtime_params", None)
+    return None if get is None else get()
+
+
 def _make_eval(env, trainer):
+    """jit(vmap over seeds) of ``(agent params, mask, key, env params) -> episode outputs``: the
+    env's runtime params (e.g. Cassie's reward) are an argument, so a fine-tune under another
+    reward evaluates with the program its source run compiled (and cached)."""
     cfg = trainer.cfg
     evaluate = make_evaluator(env, trainer.agent, cfg.eval_envs)
-    return jax.jit(jax.vmap(evaluate, in_axes=(0, None, 0)))
+    run = lambda params, mask, key, env_params: evaluate(params, mask, key, env_params=env_params)  # noqa: E731
+    return jax.jit(jax.vmap(run, in_axes=(0, None, 0, None)))
 
 
 class _Evaluator:
@@ -502,13 +530,16 @@ class _Evaluator:
     def __init__(self, env, trainer, spec: RunSpec, state, background: bool = True):
         self.trainer, self.spec = trainer, spec
         self.fn = _make_eval(env, trainer)
+        self.env_params = _env_params(env)
         self._future = None
         if background:
             params = jax.eval_shape(jax.vmap(trainer.agent_params), state)
             mask = jax.ShapeDtypeStruct((trainer.env.layout.num_droppable,), jnp.float32)
             keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), spec.num_seeds))
+            env_params = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype),
+                                      self.env_params)
             pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
-            self._future = pool.submit(lambda: self.fn.lower(params, mask, keys).compile())
+            self._future = pool.submit(lambda: self.fn.lower(params, mask, keys, env_params).compile())
             pool.shutdown(wait=False)
 
     def __call__(self, state, iteration: int) -> dict[str, float]:
@@ -518,13 +549,13 @@ class _Evaluator:
         out = None
         if self._future is not None:
             try:
-                out = self._future.result()(params, mask, keys)
+                out = self._future.result()(params, mask, keys, self.env_params)
             except Exception as e:  # noqa: BLE001 -- e.g. argument placement: use the jitted path
                 print(f"background-compiled evaluation unusable ({type(e).__name__}: {e}); "
                       "evaluating through jit", file=sys.stderr)
                 self._future = None
         if out is None:
-            out = self.fn(params, mask, keys)
+            out = self.fn(params, mask, keys, self.env_params)
         return _eval_row(jax.device_get(out))
 
 

@@ -67,11 +67,13 @@ def fail_steps(key, t_fail, num_episodes: int, episode_length: int):
 
 def make_evaluator(env, agent, num_episodes: int, episode_length: int | None = None,
                    deterministic: bool = True, mode: str = "dead"):
-    """Build ``evaluate(params, mask, key, t_fail=0, noise_std=0.0) -> dict of [E] arrays``.
+    """Build ``evaluate(params, mask, key, t_fail=0, noise_std=0.0, env_params=None) -> dict of [E] arrays``.
 
     Outputs: 'return' (undiscounted, up to the end of the episode), 'length' (agent steps),
     'fell' (1 where the task ended the episode before the time limit), 'fail_step' (the onset
-    used). ``mode`` and the sizes are static; mask, t_fail and noise_std are traced.
+    used). ``mode`` and the sizes are static; mask, t_fail and noise_std are traced, and so is
+    ``env_params`` (the env's ``runtime_params()``, e.g. Cassie's reward; None: the env's config,
+    as constants of the program).
     """
     if mode not in MODES:
         raise ValueError(f"unknown failure mode {mode!r}; valid: {', '.join(MODES)}")
@@ -80,10 +82,12 @@ def make_evaluator(env, agent, num_episodes: int, episode_length: int | None = N
     reset = jax.vmap(env.reset)
     step = jax.vmap(env.step)
 
-    def evaluate(params, mask, key, t_fail=0, noise_std=0.0) -> dict[str, jax.Array]:
+    def evaluate(params, mask, key, t_fail=0, noise_std=0.0, env_params=None) -> dict[str, jax.Array]:
         k_reset, k_act = jax.random.split(key)  # as before schedules existed: same episodes
         k_onset = jax.random.fold_in(key, 7)
-        state = reset(jax.random.split(k_reset, num_episodes))
+        reset_keys = jax.random.split(k_reset, num_episodes)
+        state = (reset(reset_keys) if env_params is None
+                 else jax.vmap(env.reset, in_axes=(0, None))(reset_keys, env_params))
         mask = jnp.broadcast_to(jnp.asarray(mask, jnp.float32),
                                 (num_episodes, layout.num_droppable))
         onset = fail_steps(k_onset, t_fail, num_episodes, length)

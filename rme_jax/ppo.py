@@ -431,9 +431,14 @@ class PPOTrainer:
         the unroll's start (for recurrent policies)."""
         cfg = self.cfg
         k_reset, k_mask, k_steps = jax.random.split(key, 3)
-        pool = sharding.constrain_envs(
-            (self._reset(jax.random.split(k_reset, cfg.num_envs)),
-             self._draw_masks(k_mask, cfg.num_envs)), self.mesh)
+        reset_keys = jax.random.split(k_reset, cfg.num_envs)
+        # the env's runtime params (reward weights, command ranges: envs.base.MjxEnv.reset) come
+        # from the episodes running, which got them at init: they are data of this program, not
+        # constants, so a run under other params compiles the very same program
+        env_params = rs.env_state.info.get("env_params")
+        fresh = (self._reset(reset_keys) if env_params is None
+                 else jax.vmap(self.env.reset)(reset_keys, env_params))
+        pool = sharding.constrain_envs((fresh, self._draw_masks(k_mask, cfg.num_envs)), self.mesh)
         rs = sharding.constrain_envs(rs, self.mesh)
         carry0 = rs.carry
         step = functools.partial(self._env_step, params, normalizer, pool, imputer=imputer)

@@ -325,6 +325,46 @@ def test_resume_from_the_portable_export_alone(tmp_path):
         driver.run(spec, run, resume=True, progress=False)
 
 
+def _edit_signature(ckpt_dir: str, step: int, field: str) -> None:
+    """Make the saved tree signature of checkpoint ``step`` differ in one leaf of ``field``."""
+    path = os.path.join(ckpt_dir, str(step), "meta", "metadata")
+    with open(path) as f:
+        meta = json.load(f)
+    # leaves are '.field...' in a full checkpoint, "['field']..." in a portable export
+    i = next(i for i, s in enumerate(meta["signature"])
+             if s.startswith(f".{field}") or s.startswith(f"['{field}']"))
+    meta["signature"][i] = meta["signature"][i].replace("float32", "float16").replace("int32", "int16")
+    assert meta["signature"][i] != json.load(open(path))["signature"][i]
+    with open(path, "w") as f:
+        json.dump(meta, f)
+
+
+def test_a_full_checkpoint_whose_episode_state_changed_resumes_from_the_portable_export(tmp_path):
+    """A full checkpoint of an earlier version whose env state had other fields (Cassie's
+    info['env_params'], 2026-12-22) no longer restores; the portable export of the same
+    iteration does, with fresh episodes. A change in what the export holds still refuses."""
+    from rme_jax.checkpoint import SignatureMismatch
+
+    cfg = tiny_ppo(num_envs=8, unroll_length=10, iterations=4, chunk_iterations=2)
+    spec = driver.RunSpec(env="probe-reach", algo="ppo", algo_config=cfg)
+    run = str(tmp_path / "run")
+    a = driver.run(spec, run, max_chunks=1, progress=False)
+    ckpts = os.path.join(run, "checkpoints")
+    _edit_signature(ckpts, 2, "rollout")
+    logs = []
+    b = driver.run(spec, run, resume=True, max_chunks=0, progress=False, log=logs.append)
+    assert any("does not match this version's rollout state" in m and driver.PORTABLE_DIR in m
+               for m in logs), logs
+    for field in ("params", "opt_state", "normalizer", "iteration"):
+        for x, y in zip(jax.tree.leaves(getattr(a, field)), jax.tree.leaves(getattr(b, field))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=field)
+    # the network changed too: the export refuses as well, and says what differs
+    _edit_signature(os.path.join(run, driver.PORTABLE_DIR), 2, "params")
+    with pytest.raises(SignatureMismatch, match="does not match this network/config"):
+        driver.run(spec, run, resume=True, max_chunks=0, progress=False)
+    assert Checkpointed(run) == [2]  # nothing was lost or overwritten
+
+
 def test_the_wall_clock_starts_when_the_caller_says(tmp_path):
     """train.py passes its process start, so time_s and --max-minutes include imports and setup."""
     import time
@@ -521,7 +561,8 @@ def test_the_best_evaluation_is_kept_and_eval_loads_it(tmp_path):
     # the kept params score what the training-time evaluation saw (same program, same keys)
     fn = driver._make_eval(loaded.env, loaded.trainer)
     keys = jax.random.split(jax.random.PRNGKey(10_000 + best_it), loaded.spec.num_seeds)
-    out = fn(loaded.params, jax.numpy.ones((loaded.env.layout.num_droppable,)), keys)
+    out = fn(loaded.params, jax.numpy.ones((loaded.env.layout.num_droppable,)), keys,
+             driver._env_params(loaded.env))
     assert driver._eval_row(jax.device_get(out))["eval/return"] == pytest.approx(evals[best_it], rel=1e-6)
     with pytest.raises(CheckpointError, match="best export"):
         fe.load_run(run, step=best_it + 1, best=True)
