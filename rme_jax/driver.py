@@ -390,8 +390,29 @@ def _chunk_program(trainer, n: int, shardings):
 
 def _compile_chunk(trainer, state, n: int, shardings):
     """``_chunk_program``, compiled before its first call (so that the compile is kept out of the
-    chunk's duration)."""
-    return _chunk_program(trainer, n, shardings).lower(state).compile()
+    chunk's duration). With ``RME_PROGRAM_DIR`` set, the lowered program (StableHLO, without
+    locations) is also written there as ``chunk-<sha256[:16]>.mlir.gz`` and its hash printed: two
+    processes that should share a persistent-cache entry can then be compared."""
+    lowered = _chunk_program(trainer, n, shardings).lower(state)
+    out_dir = os.environ.get("RME_PROGRAM_DIR")
+    if out_dir:
+        _keep_program(lowered.as_text(), out_dir, f"chunk of {n} iterations")
+    return lowered.compile()
+
+
+def _keep_program(text: str, out_dir: str, what: str) -> str:
+    import gzip
+    import hashlib
+
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, f"chunk-{digest}.mlir.gz")
+    if not os.path.exists(path):
+        with gzip.open(path + ".tmp", "wt") as f:
+            f.write(text)
+        os.replace(path + ".tmp", path)
+    print(f"program: {what}, sha256 {digest} ({len(text):,} chars) in {path}", file=sys.stderr)
+    return digest
 
 
 def _refuse_non_finite(metrics, run_dir: str, iteration: int, n: int, steps_per_it: int,

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import re
 import shutil
 import threading
 
@@ -363,6 +364,26 @@ def test_a_full_checkpoint_whose_episode_state_changed_resumes_from_the_portable
     with pytest.raises(SignatureMismatch, match="does not match this network/config"):
         driver.run(spec, run, resume=True, max_chunks=0, progress=False)
     assert Checkpointed(run) == [2]  # nothing was lost or overwritten
+
+
+def test_a_resumed_run_compiles_the_very_program_of_the_run_it_continues(tmp_path, monkeypatch, capsys):
+    """RME_PROGRAM_DIR keeps each process's lowered training chunk: a resume (from the full
+    checkpoint, or from the portable export alone) lowers the same program as the fresh start,
+    so a persistent compilation cache serves it (on the H100 on 2026-12-22 two resumes compiled
+    for 82-86 s instead of about 27 s from the cache; these files show where programs differ)."""
+    import shutil
+
+    programs = tmp_path / "programs"
+    monkeypatch.setenv("RME_PROGRAM_DIR", str(programs))
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
+    assert train.main(args + ["--max-chunks", "1"]) == 0
+    assert train.main(["--resume", run, "--quiet", "--max-chunks", "1"]) == 0
+    shutil.rmtree(os.path.join(run, "checkpoints"))
+    assert train.main(["--resume", run, "--quiet", "--max-chunks", "1"]) == 0
+    digests = re.findall(r"program: chunk of 2 iterations, sha256 ([0-9a-f]{16})", capsys.readouterr().err)
+    assert len(digests) == 3 and len(set(digests)) == 1, digests
+    assert [p.name for p in programs.iterdir()] == [f"chunk-{digests[0]}.mlir.gz"]
 
 
 def test_the_wall_clock_starts_when_the_caller_says(tmp_path):
