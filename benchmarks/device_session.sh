@@ -40,9 +40,11 @@ RUNS=${RUNS:-$PWD/runs/device}
 if [ -n "${JAX_CACHE:-}" ]; then
   export JAX_COMPILATION_CACHE_DIR=$RUNS/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
   mkdir -p "$JAX_COMPILATION_CACHE_DIR"; echo "compilation cache: $JAX_COMPILATION_CACHE_DIR ($(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1))"
-  # each process's training chunk, lowered, comes back in results.tgz (programs/): a resume
-  # that misses the cache can be diffed against the process before it (driver._compile_chunk)
-  export RME_PROGRAM_DIR=$FINAL/programs  # beside results.tgz, not in it (its 16 MB)
+  # each process's training chunk, lowered (about 0.5 MB gzipped for Cassie), comes back as
+  # programs/chunk-<sha>.mlir.gz beside results.tgz (not in it: that one is near the 16 MB a
+  # returned file may have): a resume that misses the cache can be diffed against the process
+  # before it (driver._compile_chunk)
+  export RME_PROGRAM_DIR=$FINAL/programs
 fi
 copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training checkpoints
   [ -d "$2" ] || return

@@ -396,7 +396,10 @@ def _compile_chunk(trainer, state, n: int, shardings):
     lowered = _chunk_program(trainer, n, shardings).lower(state)
     out_dir = os.environ.get("RME_PROGRAM_DIR")
     if out_dir:
-        _keep_program(lowered.as_text(), out_dir, f"chunk of {n} iterations")
+        try:
+            _keep_program(lowered.as_text(), out_dir, f"chunk of {n} iterations")
+        except OSError as e:  # a diagnostic: never the reason a run stops
+            print(f"program not kept in {out_dir}: {e}", file=sys.stderr)
     return lowered.compile()
 
 
