@@ -58,6 +58,9 @@ def _base_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-chunks", type=int, default=None, help="stop after N chunks (resumable)")
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop after this much wall-clock time, at a chunk boundary (resumable)")
+    p.add_argument("--max-total-minutes", type=float, default=None,
+                   help="stop before the run's wall-clock summed over all its sessions (its time_s) "
+                        "would pass this, at a chunk boundary (resumable)")
     p.add_argument("--stop-at-return", type=float, default=None, metavar="R",
                    help="stop after the first evaluation (no failure) whose return reaches R, at "
                         "that chunk (resumable): time to a target return")
@@ -152,7 +155,8 @@ def main(argv=None, started_at: float | None = None) -> int:
                    max_chunks=args.max_chunks, progress=not args.quiet,
                    devices=None if args.devices == 0 else args.devices,
                    max_seconds=None if args.max_minutes is None else 60 * args.max_minutes,
-                   started_at=started_at, stop=stop, stop_at_return=args.stop_at_return)
+                   started_at=started_at, stop=stop, stop_at_return=args.stop_at_return,
+                   max_total_seconds=None if args.max_total_minutes is None else 60 * args.max_total_minutes)
     except KeyboardInterrupt:
         return 130
     except (driver.CheckpointError, driver.TrainingDiverged, driver.RunLogError) as e:

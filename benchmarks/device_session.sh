@@ -88,18 +88,20 @@ train_step() {
   var=${prefix}_$(echo "${step#*-}" | tr 'a-z-' 'A-Z_'); [ "${step#*-}" = "$step" ] && var=${prefix}_FLAGS
   echo "flags: ${!var:-}"
   local mins=$(awk "BEGIN{print ($limit - 45) / 60}")
+  # TRAIN_TOTAL_MINUTES: the run's wall-clock over all its processes (train.py --max-total-minutes)
+  local total=(); [ -n "${TRAIN_TOTAL_MINUTES:-}" ] && total=(--max-total-minutes "$TRAIN_TOTAL_MINUTES")
   if [ -n "$(saved_state "$RUNS/$step")" ] || [ -n "$(saved_state "runs/gpu/$step")" ]; then
     if [ -z "$(saved_state "$RUNS/$step")" ]; then
       # (a device copy without a saved state is moved aside, never deleted)
       mkdir -p $RUNS && move_aside "$RUNS/$step" && cp -r "runs/gpu/$step" "$RUNS/$step"
     fi
-    timeout -k 60 "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${RESUME_FLAGS:-}
+    timeout -k 60 "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${total[@]+"${total[@]}"} ${RESUME_FLAGS:-}
   else
     # a dir without any checkpoint (a run cut off before its first save) is moved aside, not
     # reused: train.py refuses to start a fresh run in a directory that holds one
     move_aside "$RUNS/$step"
     timeout -k 60 "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
-      --max-minutes $mins --run-dir $RUNS/$step ${!var:-}
+      --max-minutes $mins ${total[@]+"${total[@]}"} --run-dir $RUNS/$step ${!var:-}
   fi
   local rc=$?
   if [ -n "${JAX_CACHE:-}" ]; then  # which chunk programs the cache holds: a new name = a miss

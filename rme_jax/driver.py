@@ -142,7 +142,8 @@ class TrainingDiverged(RuntimeError):
 def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | None = None,
         max_chunks: int | None = None, max_seconds: float | None = None, progress: bool = True,
         devices: int | None = 1, log=print, started_at: float | None = None,
-        stop: threading.Event | None = None, stop_at_return: float | None = None) -> Any:
+        stop: threading.Event | None = None, stop_at_return: float | None = None,
+        max_total_seconds: float | None = None) -> Any:
     """Train (or resume) the run in ``run_dir``; returns the final stacked training state.
 
     ``stop``: once set (train.py sets it on SIGTERM), the run stops at the end of the chunk in
@@ -163,6 +164,10 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     devices) shards the env batch over that many devices (rme_jax.sharding); the result is the
     single-device result up to floating-point reassociation. ``started_at`` (a ``time.time()``)
     is when this session's wall-clock starts (default: now); train.py passes its process start.
+    ``max_total_seconds`` budgets the run's wall-clock summed over its sessions (the ``time_s``
+    of its metrics) the same way; a resumed session starts its first chunk only if the run's
+    last chunk, evaluation and compile, as logged, still fit (a 30-minute figure that spans
+    several 10-minute calls stays within its 30 minutes by construction).
     """
     start = time.time() if started_at is None else started_at
     if not resume:
@@ -241,8 +246,16 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
         # a last chunk shorter than the others is a new program: its compile is planned for
         new_length = min(cfg.chunk_iterations, total - iteration) not in chunk_fns
         compile_next = last_compile_s if new_length else 0.0
-        return max_seconds is None or fits_next_chunk(max_seconds - (time.time() - start),
+        fits = max_seconds is None or fits_next_chunk(max_seconds - (time.time() - start),
                                                       chunks_done, chunk_s, eval_s, compile_next)
+        if fits and max_total_seconds is not None:
+            left = max_total_seconds - elapsed()
+            if chunks_done == 0:  # nothing timed in this session yet: the run's last logged figures
+                fits = left > 0 and left >= sum(_last_logged(metrics_log.rows, k) for k in
+                                                ("time/chunk_s", "eval/seconds", "time/compile_s"))
+            else:
+                fits = fits_next_chunk(left, chunks_done, chunk_s, eval_s, compile_next)
+        return fits
 
     try:
         while iteration < total and (max_chunks is None or chunks_done < max_chunks) \
@@ -416,6 +429,11 @@ def _keep_program(text: str, out_dir: str, what: str) -> str:
         os.replace(path + ".tmp", path)
     print(f"program: {what}, sha256 {digest} ({len(text):,} chars) in {path}", file=sys.stderr)
     return digest
+
+
+def _last_logged(rows, key: str) -> float:
+    """The latest value of ``key`` in the metric rows (0 where none has it)."""
+    return next((float(r[key]) for r in reversed(rows) if key in r), 0.0)
 
 
 def _refuse_non_finite(metrics, run_dir: str, iteration: int, n: int, steps_per_it: int,

@@ -401,6 +401,38 @@ def test_the_wall_clock_starts_when_the_caller_says(tmp_path):
     assert [r["iteration"] for r in rows] == [1, 2]  # no time was left: no chunk started
 
 
+def test_max_total_minutes_budgets_the_run_over_all_its_sessions(tmp_path):
+    """--max-total-minutes counts every session's wall-clock (time_s): a resumed session starts
+    no chunk that the run's last logged chunk, evaluation and compile would take past it."""
+    import time
+
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
+    total = ["--max-total-minutes", "10"]
+    assert train.main(args + total + ["--max-chunks", "1"], started_at=time.time() - 500.0) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    need = sum(driver._last_logged(rows, k) for k in ("time/chunk_s", "eval/seconds", "time/compile_s"))
+    assert need > 0
+    prior = driver.Checkpointer(os.path.join(run, "checkpoints")).read_meta()["elapsed_s"]
+    assert 500.0 <= prior < 600.0
+    # a session that starts with half of what a chunk took left of the 600 s: no chunk
+    left = need / 2
+    assert train.main(["--resume", run, "--quiet"] + total,
+                      started_at=time.time() - (600.0 - prior - left)) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    # without the total budget the same session trains on (its own --max-minutes has room)
+    assert train.main(["--resume", run, "--quiet", "--max-minutes", "10", "--max-chunks", "1"],
+                      started_at=time.time() - (600.0 - prior - left)) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+    # and a later budget with room left trains to the end
+    assert train.main(["--resume", run, "--quiet", "--max-total-minutes", "30"]) == 0
+    rows = [json.loads(line) for line in open(os.path.join(run, "metrics.jsonl"))]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5, 6]
+
+
 def test_env_set_physics_takes_a_named_preset():
     from envs.walker import PHYSICS_PRESETS
 
