@@ -50,6 +50,9 @@ copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training chec
   [ -d "$2" ] || return
   mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints --exclude='./set_aside/*/checkpoints' .) | tar xf - -C "$OUT/runs/$1"
 }
+# tar_ok: tar, where files that changed as they were read (a detached run still writing its
+# metrics and exports) are a warning (tar's status 1), not a reason to return nothing
+tar_ok() { local mode=$1; shift; tar "-$mode" "$@" --warning=no-file-changed --warning=no-file-removed; [ $? -le 1 ]; }
 resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run without its
   # checkpoints but with its portable export (PPO: the state minus env states), plus the latest
   # full checkpoint when the archive stays under the tool's 16 MiB a file. Unpack it under
@@ -60,17 +63,17 @@ resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run wi
   # each archive is written under a .tmp name and renamed in place: a call cut off mid-write
   # never returns a truncated NAME-run.tgz (whose unpacking would damage runs/gpu/NAME)
   local part="$FINAL/$1-run.tgz.tmp"
-  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" --exclude="$b/set_aside/*/checkpoints" "$b" &&
+  (cd "$2/.." && tar_ok cf $tmp --exclude="$b/checkpoints" --exclude="$b/set_aside/*/checkpoints" "$b" &&
    gzip -c $tmp > "$part" && mv "$part" "$FINAL/$1-run.tgz" &&
    if [ -n "$last" ]; then
-     tar rf $tmp "$b/checkpoints/$last" && gzip -c $tmp > "$part" &&
+     tar_ok rf $tmp "$b/checkpoints/$last" && gzip -c $tmp > "$part" &&
      if [ "$(stat -c %s "$part")" -le ${MAX_RETURN_BYTES:-16000000} ]; then
        mv "$part" "$FINAL/$1-run.tgz"
      else
        echo "$1: full checkpoint too large to return; the archive holds the portable export"
      fi
    fi); rm -f $tmp "$part"
-  if [ "$(stat -c %s "$FINAL/$1-run.tgz")" -gt ${MAX_RETURN_BYTES:-16000000} ]; then
+  if [ -f "$FINAL/$1-run.tgz" ] && [ "$(stat -c %s "$FINAL/$1-run.tgz")" -gt ${MAX_RETURN_BYTES:-16000000} ]; then
     echo "$1: even without checkpoints the run is too large to return; it resumes only on this" \
       "warm machine ($RUNS/$1)"; rm -f "$FINAL/$1-run.tgz"
   fi
@@ -78,6 +81,50 @@ resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run wi
 move_aside() { [ ! -e "$1" ] || mv "$1" "$1.unfinished-$(date +%s)"; }  # never rm a run dir
 latest_ckpt() { ls -1 "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1; }
 saved_state() { latest_ckpt "$1"; ls -1 "$1/portable" 2>/dev/null | grep -E '^[0-9]+$' | tail -1; }
+# DETACH_MINUTES=M: a training step runs as a process of its own session (setsid), which outlives
+# the call and trains on while the machine stays warm, for M minutes of wall-clock in all (its
+# --max-minutes; tdmpc2-bench steps: --max-seconds). The call waits for it up to the step's limit
+# and returns what the run has saved so far; the next call on the warm machine naming the same
+# step waits on that very process, so a run longer than one 10-minute call pays for one start, one
+# compile and one final evaluation, not one per call (a resume compiled for 82-86 s on an H100
+# on 2026-12-22). Its output goes to $RUNS/STEP.log (returned as STEP.log), its exit status to
+# $RUNS/STEP.rc once it ends; a step whose detached run has ended starts nothing again.
+detach_known() {  # a detached run of STEP has ended or is still running
+  [ -f "$RUNS/$1.rc" ] || { [ -f "$RUNS/$1.pid" ] && kill -0 "$(cat "$RUNS/$1.pid")" 2>/dev/null; }
+}
+detached() {  # detached STEP LIMIT [CMD...]: 0 once CMD has ended, 3 while it still runs; CMD is
+  # started only where no detached run of STEP is known
+  local step=$1 limit=$2; shift 2
+  local pidf=$RUNS/$step.pid rcf=$RUNS/$step.rc log=$RUNS/$step.log t0 pid
+  mkdir -p "$RUNS"
+  if ! detach_known "$step" && [ $# -eq 0 ]; then
+    echo "$step: no detached run to wait on" >&2; return 1
+  elif [ -f "$rcf" ]; then
+    echo "$step: its detached run ended earlier (rc $(cat "$rcf")); nothing started"
+    [ -f "$log" ] && cp "$log" "$OUT/$step.log"; return "$(cat "$rcf")"
+  elif [ -f "$pidf" ] && kill -0 "$(cat "$pidf")" 2>/dev/null; then
+    echo "$step: waiting on the detached run an earlier call started (pid $(cat "$pidf"))"
+  else
+    rm -f "$pidf"  # (a stale one: its process is gone)
+    # every descriptor off the call's: the tool waits for nothing but this script
+    setsid bash -c 'echo $$ > "$1"; rcf=$2; shift 2; "$@"; echo $? > "$rcf"' _ "$pidf" "$rcf" "$@" \
+      > "$log" 2>&1 < /dev/null &
+    for _ in $(seq 50); do [ -s "$pidf" ] && break; sleep 0.1; done
+    echo "$step: detached run started (pid $(cat "$pidf" 2>/dev/null)): $*"
+  fi
+  pid=$(cat "$pidf" 2>/dev/null); t0=$(date +%s)
+  while [ ! -f "$rcf" ] && kill -0 "$pid" 2>/dev/null && [ $(( $(date +%s) - t0 )) -lt "$limit" ]; do
+    sleep 1
+  done
+  [ -f "$log" ] && { cp "$log" "$OUT/$step.log"; tail -n 25 "$log"; }
+  if [ -f "$rcf" ]; then echo "$step: detached run ended, rc $(cat "$rcf")"; return "$(cat "$rcf")"; fi
+  if kill -0 "$pid" 2>/dev/null; then
+    echo "$step: still training (pid $pid) after ${limit}s; the next call on this warm machine" \
+      "naming $step waits on it (what it has saved so far comes back now)"
+    return 3
+  fi
+  echo "$step: the detached run (pid $pid) is gone without an exit status" >&2; return 1
+}
 # train_step STEP LIMIT ENV ALGO: a train.py run named STEP; flags from $PPO_NAME / $CASSIE_NAME /
 # $TDMPC2_NAME (upper case; the bare step reads PPO_FLAGS / CASSIE_FLAGS / TDMPC2_FLAGS). If
 # $RUNS/STEP (a warm machine) or runs/gpu/STEP (carried here) holds a checkpoint, the run resumes
@@ -87,21 +134,33 @@ train_step() {
   prefix=$(echo "${step%%-*}" | tr 'a-z' 'A-Z')
   var=${prefix}_$(echo "${step#*-}" | tr 'a-z-' 'A-Z_'); [ "${step#*-}" = "$step" ] && var=${prefix}_FLAGS
   echo "flags: ${!var:-}"
-  local mins=$(awk "BEGIN{print ($limit - 45) / 60}")
+  local mins=$(awk "BEGIN{print ($limit - 45) / 60}") cmd
+  [ -n "${DETACH_MINUTES:-}" ] && mins=$DETACH_MINUTES
   # TRAIN_TOTAL_MINUTES: the run's wall-clock over all its processes (train.py --max-total-minutes)
   local total=(); [ -n "${TRAIN_TOTAL_MINUTES:-}" ] && total=(--max-total-minutes "$TRAIN_TOTAL_MINUTES")
-  if [ -n "$(saved_state "$RUNS/$step")" ] || [ -n "$(saved_state "runs/gpu/$step")" ]; then
+  if [ -n "${DETACH_MINUTES:-}" ] && detach_known "$step"; then
+    :  # a detached run of this step is training (or has ended): no other is started or resumed
+  elif [ -n "$(saved_state "$RUNS/$step")" ] || [ -n "$(saved_state "runs/gpu/$step")" ]; then
     if [ -z "$(saved_state "$RUNS/$step")" ]; then
       # (a device copy without a saved state is moved aside, never deleted)
       mkdir -p $RUNS && move_aside "$RUNS/$step" && cp -r "runs/gpu/$step" "$RUNS/$step"
     fi
-    timeout -k 60 "$limit" python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${total[@]+"${total[@]}"} ${RESUME_FLAGS:-}
+    cmd=(python3 train.py --resume $RUNS/$step --quiet --max-minutes $mins ${total[@]+"${total[@]}"} ${RESUME_FLAGS:-})
   else
     # a dir without any checkpoint (a run cut off before its first save) is moved aside, not
     # reused: train.py refuses to start a fresh run in a directory that holds one
     move_aside "$RUNS/$step"
-    timeout -k 60 "$limit" python3 train.py --env $env --algo $algo --preset default --quiet \
-      --max-minutes $mins ${total[@]+"${total[@]}"} --run-dir $RUNS/$step ${!var:-}
+    cmd=(python3 train.py --env $env --algo $algo --preset default --quiet \
+      --max-minutes $mins ${total[@]+"${total[@]}"} --run-dir $RUNS/$step ${!var:-})
+  fi
+  if [ -n "${DETACH_MINUTES:-}" ]; then
+    if [ -n "${cmd+x}" ]; then  # its own cap: the run's budget and two minutes for the last save
+      detached "$step" "$limit" timeout -k 60 "$(awk "BEGIN{print int($DETACH_MINUTES * 60 + 120)}")" "${cmd[@]}"
+    else
+      detached "$step" "$limit"
+    fi
+  else
+    timeout -k 60 "$limit" "${cmd[@]}"
   fi
   local rc=$?
   if [ -n "${JAX_CACHE:-}" ]; then  # which chunk programs the cache holds: a new name = a miss
@@ -156,8 +215,17 @@ for item in "$@"; do
         # in $RUNS/STEP: the same step on a still-warm machine resumes there
         var=$(echo "$step" | tr 'a-z-' 'A-Z_'); out=tdmpc2_walker.json
         [ "$step" = tdmpc2-bench ] || out=$step.json
-        timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${!var:-} --ckpt-dir $RUNS/$step \
-          --max-seconds $(( limit - 40 )) --out "$OUT/$out"
+        if [ -z "${DETACH_MINUTES:-}" ]; then
+          timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${!var:-} --ckpt-dir $RUNS/$step \
+            --max-seconds $(( limit - 40 )) --out "$OUT/$out"
+        elif detach_known "$step"; then
+          detached "$step" "$limit"
+        else
+          detached "$step" "$limit" timeout -k 60 "$(awk "BEGIN{print int($DETACH_MINUTES * 60 + 60)}")" \
+            python3 benchmarks/tdmpc2_walker.py ${!var:-} --ckpt-dir $RUNS/$step \
+            --max-seconds "$(awk "BEGIN{print int($DETACH_MINUTES * 60 - 40)}")" --out "$RUNS/$out"
+        fi
+        rc=$?; [ -n "${DETACH_MINUTES:-}" ] && [ -f "$RUNS/$out" ] && cp "$RUNS/$out" "$OUT/$out"; (exit $rc)
       else
         train_step "$step" "$limit" walker-walk tdmpc2
       fi ;;

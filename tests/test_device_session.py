@@ -63,3 +63,74 @@ def test_a_train_step_passes_the_runs_total_budget_to_train_py(tmp_path):
     printed = run_session(tmp_path, "ppo-x:100", PATH=path, TRAIN_TOTAL_MINUTES="15.5")
     call = next(line for line in printed.splitlines() if line.startswith("train.py call:"))
     assert "--resume" in call and "--max-total-minutes 15.5" in call, call
+
+
+def _stub_python(tmp_path, body):
+    stub = tmp_path / "bin"
+    stub.mkdir(exist_ok=True)
+    (stub / "python3").write_text("#!/usr/bin/env bash\n" + body)
+    (stub / "python3").chmod(0o755)
+    return f"{stub}{os.pathsep}{os.environ['PATH']}"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_a_detached_training_step_outlives_its_call_and_the_next_call_waits_on_it(tmp_path, request):
+    """DETACH_MINUTES: the train.py process runs in a session of its own, so the call returns at
+    its limit while the run trains on (and what it has saved comes back); the next call naming
+    the step waits on that very process (no second start, no resume), and once it has ended a
+    call starts nothing again. The stub python3 saves a checkpoint, then trains until told to
+    stop (a file), so no timing decides the test."""
+    calls, release = tmp_path / "calls.txt", tmp_path / "release"
+    request.addfinalizer(release.touch)  # a failed check never leaves the stub training on
+    path = _stub_python(tmp_path, f"""echo "train.py call: $*" >> {calls}
+while [ $# -gt 0 ]; do [ "$1" = --run-dir ] && rd=$2; shift; done
+mkdir -p "$rd/checkpoints/1" && echo 1 > "$rd/metrics.jsonl" && echo "chunk 1 saved"
+while [ ! -e {release} ]; do sleep 0.2; done
+echo "trained to the end"; exit 7
+""")
+    env = dict(PATH=path, DETACH_MINUTES="2.5", TRAIN_TOTAL_MINUTES="2.5")
+    printed = run_session(tmp_path, "ppo-x:2", **env)
+    assert "ppo-x: still training (pid" in printed and "=== ppo-x rc=3" in printed, printed
+    pid = int((tmp_path / "runs" / "ppo-x.pid").read_text())
+    assert _alive(pid), "the detached run ended with the call that started it"
+    # it leads a session of its own: the device tool, which ends the call's processes, spares it
+    assert os.getsid(pid) == pid != os.getsid(0)
+    started = calls.read_text().splitlines()
+    assert len(started) == 1 and "--max-minutes 2.5 --max-total-minutes 2.5" in started[0], started
+    assert "--run-dir" in started[0] and "--resume" not in started[0]
+    import tarfile
+    with tarfile.open(tmp_path / "out" / "results.tgz") as t:  # the run so far came back
+        names = t.getnames()
+    assert "./runs/ppo-x/metrics.jsonl" in names and "./ppo-x.log" in names, names
+    assert os.path.isfile(tmp_path / "out" / "ppo-x-run.tgz")
+    # the next call: the run holds a checkpoint now, yet it is neither resumed nor started again
+    release.touch()
+    printed = run_session(tmp_path, "ppo-x:60", **env)
+    assert "waiting on the detached run an earlier call started" in printed, printed
+    assert "trained to the end" in printed and "ppo-x: detached run ended, rc 7" in printed
+    assert "=== ppo-x rc=7" in printed
+    assert len(calls.read_text().splitlines()) == 1
+    printed = run_session(tmp_path, "ppo-x:60", **env)
+    assert "its detached run ended earlier (rc 7); nothing started" in printed, printed
+    assert len(calls.read_text().splitlines()) == 1
+    # without DETACH_MINUTES the same step resumes its run as before
+    printed = run_session(tmp_path, "ppo-x:60", PATH=path)
+    started = calls.read_text().splitlines()
+    assert len(started) == 2 and "--resume" in started[1], started
+
+
+def test_a_detached_step_whose_process_died_starts_afresh_not_on_a_stale_pid(tmp_path):
+    path = _stub_python(tmp_path, 'echo "train.py call: $*"; exit 0\n')
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    (runs / "ppo-y.pid").write_text("999999999\n")  # no such process; no exit status kept
+    printed = run_session(tmp_path, "ppo-y:30", PATH=path, DETACH_MINUTES="1")
+    assert "ppo-y: detached run started (pid" in printed and "ppo-y: detached run ended, rc 0" in printed
+    assert int((runs / "ppo-y.pid").read_text()) != 999999999
