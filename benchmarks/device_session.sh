@@ -78,6 +78,33 @@ resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run wi
       "warm machine ($RUNS/$1)"; rm -f "$FINAL/$1-run.tgz"
   fi
 }
+# snapshot_run SRC DST: a copy of a run that a detached process is still writing, of finished
+# saves only. Orbax renames a step into place once it is written and deletes an older one only
+# after a newer one is in place, so a step that is still each store's latest once the copy is
+# done was whole all through it; a copy during which a store's latest changed (a save, then the
+# deletion of the step being read: seen on the CPU on 2026-12-24, half of portable/80 copied) is
+# made again, up to 5 times. Each store (checkpoints, portable, agent, best) comes with its
+# latest step only, as resumable_run returns it.
+STORES="checkpoints portable agent best"
+latest_step() { ls -1 "$1" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1; }
+latest_steps() { local st; for st in $STORES; do echo "$st/$(latest_step "$1/$st")"; done; }
+snapshot_run() {
+  local src=$1 dst=$2 st n want
+  for _ in 1 2 3 4 5; do
+    rm -rf "$dst"; mkdir -p "$dst"
+    (cd "$src" && tar cf - $(for st in $STORES; do echo "--exclude=./$st"; done) . 2>/dev/null) |
+      tar xf - -C "$dst" 2>/dev/null
+    want=$(latest_steps "$src")
+    for st in $STORES; do
+      n=$(latest_step "$src/$st")
+      [ -z "$n" ] || { mkdir -p "$dst/$st" && cp -a "$src/$st/$n" "$dst/$st/" 2>/dev/null; }
+    done
+    [ "$want" = "$(latest_steps "$src")" ] && [ "$want" = "$(latest_steps "$dst")" ] && return 0
+    sleep 1
+  done
+  echo "snapshot of $src: a save came during each of 5 copies; the copy may hold a step in part" >&2
+  return 1
+}
 move_aside() { [ ! -e "$1" ] || mv "$1" "$1.unfinished-$(date +%s)"; }  # never rm a run dir
 latest_ckpt() { ls -1 "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1; }
 saved_state() { latest_ckpt "$1"; ls -1 "$1/portable" 2>/dev/null | grep -E '^[0-9]+$' | tail -1; }
@@ -166,8 +193,12 @@ train_step() {
   if [ -n "${JAX_CACHE:-}" ]; then  # which chunk programs the cache holds: a new name = a miss
     echo "compilation cache after $step: $(ls "$JAX_COMPILATION_CACHE_DIR" | grep -o '^jit_run_chunk-[0-9a-f]\{12\}' | tr '\n' ' ')"
   fi
-  copy_run "$step" $RUNS/$step
-  resumable_run "$step" $RUNS/$step
+  local from=$RUNS/$step
+  if [ $rc -eq 3 ] && [ -n "${DETACH_MINUTES:-}" ]; then  # still training: a consistent copy
+    from=/tmp/snapshots/$step; snapshot_run "$RUNS/$step" "$from"
+  fi
+  copy_run "$step" "$from"
+  resumable_run "$step" "$from"
   return $rc
 }
 # EVAL_RUN: a run directory to evaluate (e.g. one brought back by an earlier call and carried)

@@ -134,3 +134,36 @@ def test_a_detached_step_whose_process_died_starts_afresh_not_on_a_stale_pid(tmp
     printed = run_session(tmp_path, "ppo-y:30", PATH=path, DETACH_MINUTES="1")
     assert "ppo-y: detached run started (pid" in printed and "ppo-y: detached run ended, rc 0" in printed
     assert int((runs / "ppo-y.pid").read_text()) != 999999999
+
+
+def test_what_a_still_training_detached_run_returns_holds_whole_saves_only(tmp_path, request):
+    """The snapshot of a run that is still writing: a save that lands while the copy is made
+    (a newer portable step, the older one deleted as it is read; seen on the CPU on 2026-12-24)
+    makes it copy again, so the returned archive holds the newer step whole, not half the old
+    one. A stub cp lands that save during the first copy of a portable step."""
+    release, mark = tmp_path / "release", tmp_path / "raced"
+    request.addfinalizer(release.touch)
+    path = _stub_python(tmp_path, f"""while [ $# -gt 0 ]; do [ "$1" = --run-dir ] && rd=$2; shift; done
+for st in checkpoints portable agent; do mkdir -p "$rd/$st/1" && echo a > "$rd/$st/1/a" && echo b > "$rd/$st/1/b"; done
+echo 1 > "$rd/metrics.jsonl"
+while [ ! -e {release} ]; do sleep 0.2; done
+""")
+    (tmp_path / "bin" / "cp").write_text(f"""#!/usr/bin/env bash
+src=${{@: -2:1}}
+if [[ $src =~ /portable/([0-9]+)$ ]] && [ ! -e {mark} ]; then
+  touch {mark}; n=${{BASH_REMATCH[1]}}; next=${{src%/*}}/$((n + 1))
+  mkdir -p "$next" && echo a > "$next/a" && echo b > "$next/b" && rm "$src/b"
+fi
+PATH=${{PATH#*:}} exec cp "$@"
+""")
+    (tmp_path / "bin" / "cp").chmod(0o755)
+    printed = run_session(tmp_path, "ppo-x:2", PATH=path, DETACH_MINUTES="1")
+    assert "ppo-x: still training" in printed and mark.exists(), printed
+    import tarfile
+    with tarfile.open(tmp_path / "out" / "ppo-x-run.tgz") as t:
+        names = set(t.getnames())
+    assert {"ppo-x/portable/2/a", "ppo-x/portable/2/b", "ppo-x/agent/1/b", "ppo-x/checkpoints/1/b",
+            "ppo-x/metrics.jsonl"} <= names, sorted(names)
+    assert not any(n.startswith("ppo-x/portable/1") for n in names), sorted(names)
+    # the run itself is untouched by the copy
+    assert sorted(os.listdir(tmp_path / "runs" / "ppo-x" / "portable")) == ["1", "2"]
