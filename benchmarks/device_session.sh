@@ -50,9 +50,6 @@ copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training chec
   [ -d "$2" ] || return
   mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints --exclude='./set_aside/*/checkpoints' .) | tar xf - -C "$OUT/runs/$1"
 }
-# tar_ok: tar, where files that changed as they were read (a detached run still writing its
-# metrics and exports) are a warning (tar's status 1), not a reason to return nothing
-tar_ok() { local mode=$1; shift; tar "-$mode" "$@" --warning=no-file-changed --warning=no-file-removed; [ $? -le 1 ]; }
 resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run without its
   # checkpoints but with its portable export (PPO: the state minus env states), plus the latest
   # full checkpoint when the archive stays under the tool's 16 MiB a file. Unpack it under
@@ -63,10 +60,10 @@ resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run wi
   # each archive is written under a .tmp name and renamed in place: a call cut off mid-write
   # never returns a truncated NAME-run.tgz (whose unpacking would damage runs/gpu/NAME)
   local part="$FINAL/$1-run.tgz.tmp"
-  (cd "$2/.." && tar_ok cf $tmp --exclude="$b/checkpoints" --exclude="$b/set_aside/*/checkpoints" "$b" &&
+  (cd "$2/.." && tar cf $tmp --exclude="$b/checkpoints" --exclude="$b/set_aside/*/checkpoints" "$b" &&
    gzip -c $tmp > "$part" && mv "$part" "$FINAL/$1-run.tgz" &&
    if [ -n "$last" ]; then
-     tar_ok rf $tmp "$b/checkpoints/$last" && gzip -c $tmp > "$part" &&
+     tar rf $tmp "$b/checkpoints/$last" && gzip -c $tmp > "$part" &&
      if [ "$(stat -c %s "$part")" -le ${MAX_RETURN_BYTES:-16000000} ]; then
        mv "$part" "$FINAL/$1-run.tgz"
      else
@@ -106,8 +103,8 @@ snapshot_run() {
   return 1
 }
 move_aside() { [ ! -e "$1" ] || mv "$1" "$1.unfinished-$(date +%s)"; }  # never rm a run dir
-latest_ckpt() { ls -1 "$1/checkpoints" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1; }
-saved_state() { latest_ckpt "$1"; ls -1 "$1/portable" 2>/dev/null | grep -E '^[0-9]+$' | tail -1; }
+latest_ckpt() { latest_step "$1/checkpoints"; }
+saved_state() { latest_ckpt "$1"; latest_step "$1/portable"; }
 # DETACH_MINUTES=M: a training step runs as a process of its own session (setsid), which outlives
 # the call and trains on while the machine stays warm, for M minutes of wall-clock in all (its
 # --max-minutes; tdmpc2-bench steps: --max-seconds). The call waits for it up to the step's limit
@@ -249,9 +246,7 @@ for item in "$@"; do
         if [ -z "${DETACH_MINUTES:-}" ]; then
           timeout "$limit" python3 benchmarks/tdmpc2_walker.py ${!var:-} --ckpt-dir $RUNS/$step \
             --max-seconds $(( limit - 40 )) --out "$OUT/$out"
-        elif detach_known "$step"; then
-          detached "$step" "$limit"
-        else
+        else  # (a known detached run of the step is waited on, not started again)
           detached "$step" "$limit" timeout -k 60 "$(awk "BEGIN{print int($DETACH_MINUTES * 60 + 60)}")" \
             python3 benchmarks/tdmpc2_walker.py ${!var:-} --ckpt-dir $RUNS/$step \
             --max-seconds "$(awk "BEGIN{print int($DETACH_MINUTES * 60 - 40)}")" --out "$RUNS/$out"
