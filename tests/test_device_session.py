@@ -47,11 +47,7 @@ def test_no_step_is_shadowed_by_an_earlier_pattern():
 def test_a_train_step_passes_the_runs_total_budget_to_train_py(tmp_path):
     """TRAIN_TOTAL_MINUTES reaches train.py as --max-total-minutes, fresh and resumed (a stub
     python3 records the command line instead of training)."""
-    stub = tmp_path / "bin"
-    stub.mkdir()
-    (stub / "python3").write_text('#!/usr/bin/env bash\necho "train.py call: $*"\n')
-    (stub / "python3").chmod(0o755)
-    path = f"{stub}{os.pathsep}{os.environ['PATH']}"
+    path = _stub_python(tmp_path, 'echo "train.py call: $*"\n')
     printed = run_session(tmp_path, "ppo-x:100", PATH=path, TRAIN_TOTAL_MINUTES="15.5")
     call = next(line for line in printed.splitlines() if line.startswith("train.py call:"))
     assert "--max-total-minutes 15.5" in call and "--max-minutes 0.916667" in call, call
