@@ -51,14 +51,17 @@ def _open_existing(directory: str, max_to_keep: int = 3) -> Checkpointer | None:
 
 
 def choose_checkpoint(run_dir: str, step: int | None = None,
-                      best: bool = False) -> tuple[Checkpointer, bool]:
-    """Which checkpoint ``load_run`` restores: (its Checkpointer, whether it is an agent export).
+                      best: bool = False) -> tuple[Checkpointer, str]:
+    """Which checkpoint ``load_run`` restores: (its Checkpointer, its kind: ``"export"``,
+    ``"full"`` or ``"portable"``).
 
     ``best``: the best export (``run_dir/best``). Otherwise the agent export (params and
     normaliser only) when it holds ``step``, or for ``step=None`` when its latest step is not
-    older than the full training checkpoint's; else the training checkpoint. Opens no directory
-    that does not exist (nothing is created in the run); raises CheckpointError when there is
-    nothing to restore.
+    older than the full training checkpoint's; else the training checkpoint; and where the run
+    holds neither (a run kept to be resumed on another machine: config.json and its portable
+    export), the portable export, the training state less its transient fields. Opens no
+    directory that does not exist (nothing is created in the run); raises CheckpointError when
+    there is nothing to restore.
     """
     from rme_jax import driver
 
@@ -72,7 +75,7 @@ def choose_checkpoint(run_dir: str, step: int | None = None,
                                   f"checkpoint instead")
         if step is not None and step not in steps:
             raise CheckpointError(f"the best export of {run_dir} is step {steps[-1]}, not {step}")
-        return best_ckpt, True
+        return best_ckpt, "export"
     train_dir = os.path.join(run_dir, "checkpoints")
     ckpt = _open_existing(train_dir)
     export = _open_existing(os.path.join(run_dir, driver.AGENT_DIR), max_to_keep=1)
@@ -80,11 +83,16 @@ def choose_checkpoint(run_dir: str, step: int | None = None,
     export_steps = export.steps() if export is not None else []
     if export_steps and (step in export_steps if step is not None
                          else not train_steps or export_steps[-1] >= train_steps[-1]):
-        return export, True
-    if not train_steps:
-        raise CheckpointError(f"no checkpoint in {train_dir}" + (
-            f" (its agent export holds steps {export_steps}, not {step})" if export_steps else ""))
-    return ckpt, False
+        return export, "export"
+    if train_steps:
+        return ckpt, "full"
+    if not export_steps:
+        portable = _open_existing(os.path.join(run_dir, driver.PORTABLE_DIR), max_to_keep=1)
+        portable_steps = portable.steps() if portable is not None else []
+        if portable_steps and (step is None or step in portable_steps):
+            return portable, "portable"
+    raise CheckpointError(f"no checkpoint in {train_dir}" + (
+        f" (its agent export holds steps {export_steps}, not {step})" if export_steps else ""))
 
 
 def checkpoint_step(run_dir: str, step: int | None = None, best: bool = False) -> int:
@@ -115,7 +123,7 @@ def load_run(run_dir: str | None = None, step: int | None = None, env: str | Non
     if env is not None and env != spec.env:
         raise CheckpointError(f"run {run_dir} was trained on {spec.env!r}, not {env!r}; "
                               f"evaluate it as {spec.env!r} or pick a run of {env!r}")
-    ckpt, use_export = choose_checkpoint(run_dir, step, best)
+    ckpt, kind = choose_checkpoint(run_dir, step, best)
     meta = ckpt.read_meta(step)
     want = driver.checkpoint_meta(spec)
     for key in ("env", "algo", "num_seeds"):  # before building anything
@@ -141,9 +149,19 @@ def load_run(run_dir: str | None = None, step: int | None = None, env: str | Non
     keys = jax.random.split(jax.random.PRNGKey(spec.seed), spec.num_seeds)
     like = jax.eval_shape(jax.vmap(trainer.init), keys)
     expect = {k: want[k] for k in ("env", "algo", "num_seeds")}
-    if use_export:
+    if kind == "export":
         like = jax.eval_shape(jax.vmap(trainer.agent_params), like)
         params, meta = ckpt.restore(like, step, expect=expect)
+    elif kind == "portable":
+        transient = tuple(getattr(trainer, "transient_fields", ()))
+        part, meta = ckpt.restore(driver._portable(like, transient), step, expect=expect)
+
+        def agent_params(part):  # the transient fields, which agent_params does not read, as zeros
+            zeros = {f: jax.tree.map(lambda s: jax.numpy.zeros(s.shape, s.dtype), getattr(like, f))
+                     for f in transient}
+            return jax.vmap(trainer.agent_params)(dataclasses.replace(like, **part, **zeros))
+
+        params = jax.jit(agent_params)(part)
     else:
         state, meta = ckpt.restore(like, step, expect=expect)
         params = jax.jit(jax.vmap(trainer.agent_params))(state)

@@ -535,20 +535,33 @@ def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, 
     for a, b in zip(jax.tree.leaves(run.params), jax.tree.leaves(alone.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # the choice load_run makes, as fe.checkpoint_step reports it, without creating anything
-    for d, want_export in ((probe_run, True), (full_only, False), (export_only, True)):
-        ckpt, is_export = fe.choose_checkpoint(d)
-        assert is_export == want_export and fe.checkpoint_step(d) == run.step
-        assert os.path.isdir(os.path.join(d, "checkpoints")) == (d != export_only)
+    # a run kept to be resumed elsewhere (config.json and its portable export) evaluates too
+    portable_only = str(tmp_path / "portable_only")
+    shutil.copytree(probe_run, portable_only, ignore=shutil.ignore_patterns("checkpoints", driver.AGENT_DIR))
+    assert os.listdir(os.path.join(portable_only, driver.PORTABLE_DIR))
+    ported = fe.load_run(portable_only)
+    assert ported.step == run.step
+    for a, b in zip(jax.tree.leaves(run.params), jax.tree.leaves(ported.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for d, want_kind in ((probe_run, "export"), (full_only, "full"), (export_only, "export"),
+                         (portable_only, "portable")):
+        ckpt, kind = fe.choose_checkpoint(d)
+        assert kind == want_kind and fe.checkpoint_step(d) == run.step
+        assert os.path.isdir(os.path.join(d, "checkpoints")) == (d not in (export_only, portable_only))
         assert not os.path.exists(os.path.join(d, driver.AGENT_DIR)) or d != full_only
     with pytest.raises(CheckpointError, match="no checkpoint at step 12345"):
         fe.checkpoint_step(probe_run, step=12345)
+    with pytest.raises(CheckpointError, match="no checkpoint in"):
+        fe.load_run(portable_only, step=12345)
     bare = str(tmp_path / "bare")
-    shutil.copytree(probe_run, bare, ignore=shutil.ignore_patterns("checkpoints", driver.AGENT_DIR))
+    shutil.copytree(probe_run, bare, ignore=shutil.ignore_patterns("checkpoints", driver.AGENT_DIR,
+                                                                   driver.PORTABLE_DIR))
     with pytest.raises(CheckpointError, match="no checkpoint in"):
         fe.load_run(bare)
     with pytest.raises(CheckpointError, match="no best export"):
         fe.checkpoint_step(bare, best=True)
-    assert sorted(os.listdir(bare)) == sorted(set(os.listdir(probe_run)) - {"checkpoints", driver.AGENT_DIR})
+    assert sorted(os.listdir(bare)) == sorted(set(os.listdir(probe_run))
+                                              - {"checkpoints", driver.AGENT_DIR, driver.PORTABLE_DIR})
 
 
 def test_seed_table_joins_seeds_with_hand_worked_mean_and_std(tmp_path):
