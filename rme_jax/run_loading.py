@@ -86,13 +86,15 @@ def choose_checkpoint(run_dir: str, step: int | None = None,
         return export, "export"
     if train_steps:
         return ckpt, "full"
+    portable_steps = []
     if not export_steps:
         portable = _open_existing(os.path.join(run_dir, driver.PORTABLE_DIR), max_to_keep=1)
         portable_steps = portable.steps() if portable is not None else []
         if portable_steps and (step is None or step in portable_steps):
             return portable, "portable"
-    raise CheckpointError(f"no checkpoint in {train_dir}" + (
-        f" (its agent export holds steps {export_steps}, not {step})" if export_steps else ""))
+    held = [f"its {name} holds steps {steps}, not {step}"
+            for name, steps in (("agent export", export_steps), ("portable export", portable_steps)) if steps]
+    raise CheckpointError(f"no checkpoint in {train_dir}" + (f" ({held[0]})" if held else ""))
 
 
 def checkpoint_step(run_dir: str, step: int | None = None, best: bool = False) -> int:

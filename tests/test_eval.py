@@ -551,7 +551,7 @@ def test_agent_export_matches_the_full_checkpoint_and_suffices_alone(probe_run, 
         assert not os.path.exists(os.path.join(d, driver.AGENT_DIR)) or d != full_only
     with pytest.raises(CheckpointError, match="no checkpoint at step 12345"):
         fe.checkpoint_step(probe_run, step=12345)
-    with pytest.raises(CheckpointError, match="no checkpoint in"):
+    with pytest.raises(CheckpointError, match=r"no checkpoint in .*portable export holds steps \[\d+\], not 12345"):
         fe.load_run(portable_only, step=12345)
     bare = str(tmp_path / "bare")
     shutil.copytree(probe_run, bare, ignore=shutil.ignore_patterns("checkpoints", driver.AGENT_DIR,
