@@ -23,9 +23,10 @@
 # - anything else (the GPU policies, which the device's `tables` step evaluates in its own tree):
 #   left in the working tree for the usual `git add benchmarks/policies/NAME` and commit.
 #
-# keep_policy.sh --imputers RUN_DIR cpu-NAME: add to a CPU policy already kept the imputers fitted
-# beside RUN_DIR since (imputer_*/ that the kept copy lacks), as one more KEPT.tsv line for NAME;
-# one already kept is never replaced. (For a GPU policy: copy the imputer_*/ and git add.)
+# keep_policy.sh --imputers RUN_DIR NAME: add to a policy already kept in history (cpu-NAME or
+# gpu-NAME) the imputers fitted beside RUN_DIR since (imputer_*/ that the kept copy lacks), as one
+# more KEPT.tsv line for NAME; one already kept is never replaced. (For a policy left in the
+# tree: copy the imputer_*/ and git add.)
 #
 # keep_policy.sh --resumable RUN_DIR resume-NAME: a run to resume on another machine (config.json,
 # summary.json, metrics.jsonl and its portable/ export, about 10 MB for Cassie), kept in history
@@ -81,7 +82,7 @@ keep_in_history() {
 }
 
 if [ "$mode" = imputers ]; then
-  case "$name" in cpu-*) ;; *) echo "--imputers is for CPU policies (cpu-*) kept in history; for $name copy the imputer_*/ into $dst and git add" >&2; exit 2 ;; esac
+  case "$name" in cpu-*|gpu-*) ;; *) echo "--imputers is for policies kept in history (cpu-*, gpu-*); for $name copy the imputer_*/ into $dst and git add" >&2; exit 2 ;; esac
   have=$(commits_of "$name")
   [ -n "$have" ] || { echo "$name is not kept (no line in $kept); keep it first (without --imputers)" >&2; exit 1; }
   new=()

@@ -208,11 +208,29 @@ def test_imputers_fitted_later_join_a_kept_policy(repo):
     shutil.rmtree(kept)
     sh(repo, "bash", "benchmarks/fetch_policy.sh", "cpu-walker-x")
     assert tree_files(kept) == {**got, "imputer_lstm-h10-data-a/params.msgpack": b"lstm"}
-    # only for a policy already kept, and only for CPU policies
+    # only for a policy already kept in history: cpu-* or gpu-*, not one left in the tree
     unkept = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "cpu-walker-q", ok=False)
     assert unkept.returncode == 1 and "not kept" in unkept.stderr
-    gpu = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "ppo-preset", ok=False)
-    assert gpu.returncode == 2 and "git add" in gpu.stderr
+    intree = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/x", "ppo-preset", ok=False)
+    assert intree.returncode == 2 and "git add" in intree.stderr
+    # a GPU policy kept in history takes a later imputer the same way
+    (repo / "runs" / "y").mkdir()
+    shutil.copy(repo / "runs" / "x" / "config.json", repo / "runs" / "y" / "config.json")
+    shutil.copytree(repo / "runs" / "x" / "agent", repo / "runs" / "y" / "agent")
+    sh(repo, "bash", "benchmarks/keep_policy.sh", "runs/y", "gpu-cassie-y")
+    (repo / "runs" / "y" / "imputer_mlp-h10-data-s0").mkdir()
+    (repo / "runs" / "y" / "imputer_mlp-h10-data-s0" / "params.msgpack").write_bytes(b"s0")
+    out = sh(repo, "bash", "benchmarks/keep_policy.sh", "--imputers", "runs/y", "gpu-cassie-y")
+    assert "imputer_mlp-h10-data-s0" in out.stdout
+    assert [line[2] for line in kept_lines(repo) if line[0] == "gpu-cassie-y"] == [
+        "policy from runs/y", "imputers: imputer_mlp-h10-data-s0"]
+    assert sh(repo, "git", "status", "--porcelain").stdout == ""
+    gkept = repo / "benchmarks" / "policies" / "gpu-cassie-y"
+    shutil.rmtree(gkept)
+    sh(repo, "bash", "benchmarks/fetch_policy.sh", "gpu-cassie-y")
+    assert tree_files(gkept) == {"config.json": (repo / "runs" / "y" / "config.json").read_bytes(),
+                                 "agent/7/state": tree_files(repo / "runs" / "y")["agent/7/state"],
+                                 "imputer_mlp-h10-data-s0/params.msgpack": b"s0"}
 
 
 def test_the_kept_policies_of_this_repository_are_in_its_history():
