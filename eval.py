@@ -135,7 +135,7 @@ def _main(args, gl_note) -> int:
                         + (", learned imputation" if impute_info else "")
                         + (", env defaults" if args.env_config == "default" else "")
                         + (", env set " + " ".join(args.env_set) if args.env_set else "") + ")")
-    if imputer is not None:
+    if imputer is not None and settings.mode == "dead":
         result["imputation_curves"] = fe.imputation_curves(run, imputer, imputer_params, failures, settings)
     if run.spec.env == "cassie" and not args.no_commandability:
         result["commandability"], result["commandability_note"] = fe.commandability(
@@ -144,6 +144,9 @@ def _main(args, gl_note) -> int:
     notes = []
     if settings.policy_seed is None and (imputer is not None or result.get("commandability") or args.video):
         notes.append("the imputation curves, commandability tests and video use trained seed 0 only")
+    if imputer is not None and settings.mode != "dead":
+        notes.append("no imputation curve under --mode noisy: the mask says nothing failed, so the "
+                     "imputer fills nothing")
     if settings.fail_at_step and result.get("commandability"):
         notes.append("the commandability tests fail their sensors from the start (--fail-at-step "
                      "applies to the returns only)")

@@ -304,9 +304,12 @@ def learned_imputer(run: LoadedRun, cfg: imp.ImputerConfig, path: str | None = N
 
 
 def imputation_curves(run: LoadedRun, imputer, imputer_params, failures, settings: EvalSettings):
-    """Figure 8: {failure: {'mse', 'nmse', 'alive'} lists [T]} for every failure but 'none'.
+    """Figure 8: {failure: {'mse', 'nmse', 'alive', 'episodes'} lists [steps after the failure]}
+    for every failure but 'none'; the sensors fail at ``settings.fail_at_step``, as in the sweep.
 
     ``imputer`` None: the run's own agent imputes (PPO trained with ``--impute``)."""
+    if settings.mode != "dead":
+        raise ValueError(f"imputation curves are of dead sensors; mode is {settings.mode!r}")
     if imputer is None:
         if not isinstance(run.agent, imp.ImputingAgent):
             raise ValueError(f"run {run.run_dir} has no imputer of its own; give one")
@@ -324,6 +327,12 @@ def imputation_curves(run: LoadedRun, imputer, imputer_params, failures, setting
     masks = jnp.asarray(np.stack([m for _, m in named]))
     # failure rows in batches that keep a CPU Cassie within its safe world count (as the sweep)
     per_batch = evaluation.cpu_masks_per_batch(run.spec.env, settings.episodes)
-    rows = jax.jit(lambda p, m, k: evaluation.map_rows(lambda row: curve(p, row, k), m, per_batch))
-    out = jax.device_get(rows(params, masks, settings.keys()[0]))
-    return {n: {k: np.asarray(v[i]).tolist() for k, v in out.items()} for i, (n, _) in enumerate(named)}
+    rows = jax.jit(lambda p, m, k, t: evaluation.map_rows(lambda row: curve(p, row, k, t), m, per_batch))
+    out = jax.device_get(rows(params, masks, settings.keys()[0], settings.fail_at_step))
+    curves = {}
+    for i, (n, _) in enumerate(named):
+        # steps after the failure that some episode's time limit still held (all T when the
+        # sensors fail at step 0; T - t_fail for a later fixed step)
+        held = int(np.flatnonzero(np.asarray(out["episodes"][i]) > 0).max(initial=-1)) + 1
+        curves[n] = {k: np.asarray(v[i][:held]).tolist() for k, v in out.items()}
+    return curves

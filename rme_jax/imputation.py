@@ -44,6 +44,7 @@ from rme_jax import config as config_lib
 from rme_jax import masks as masks_lib
 from rme_jax.config import field
 from rme_jax.encoder import MLP
+from rme_jax.evaluation import fail_steps
 from rme_jax.sensors import SensorLayout
 
 IMPUTER_ARCHS = ("mlp", "lstm")
@@ -501,40 +502,62 @@ class ImputingAgent:
 
 def make_error_curve(env, agent: ImputingAgent, num_episodes: int,
                      episode_length: int | None = None, deterministic: bool = True):
-    """Build ``curve(params, mask [K], key) -> dict of [T]``: imputation error per time step.
+    """Build ``curve(params, mask [K], key, t_fail=0) -> dict of [T]``: imputation error per step
+    after the failure.
 
-    The sensors failed in ``mask`` fail at step 0 and stay failed; the imputing agent acts.
-    'mse': mean squared error over the failed entries (raw units), averaged over the episodes
-    still running; 'nmse': the same in units of the imputer's data std; 'alive': fraction of
-    episodes still running at that step.
+    The sensors failed in ``mask`` fail at agent step ``t_fail`` (an int, or
+    ``evaluation.RANDOM_FAIL_STEP`` for a uniformly random step of each episode, drawn as the
+    failure sweep draws it from the same key) and stay failed; before it the imputer sees them.
+    Index ``s`` of every output is ``s`` steps after the episode's failure: 'mse' is the mean
+    squared error over the failed entries (raw units), averaged over the episodes still running
+    ``s`` steps after their failure; 'nmse' the same in units of the imputer's data std; 'alive'
+    the fraction of the episodes running at their failure that still run ``s`` steps later;
+    'episodes' how many episodes had ``s`` steps left in their time limit after a failure they
+    were running at (0 past the end of every episode's window: the caller trims those).
     """
     length = int(episode_length or env.config.episode_length)
     layout = env.layout
     reset, step = jax.vmap(env.reset), jax.vmap(env.step)
 
-    def curve(params, mask, key):
-        k_reset, k_act = jax.random.split(key)
+    def curve(params, mask, key, t_fail=0):
+        k_reset, k_act = jax.random.split(key)  # the failure sweep's split: the same episodes
+        onset = fail_steps(jax.random.fold_in(key, 7), t_fail, num_episodes, length)
         state = reset(jax.random.split(k_reset, num_episodes))
         mask = jnp.broadcast_to(jnp.asarray(mask, jnp.float32), (num_episodes, layout.num_droppable))
-        failed = 1.0 - layout.expand(mask)
-        n_failed = jnp.maximum(failed.sum(-1), 1.0)
         var = params["imputer"]["std"] ** 2
+        zeros = jnp.zeros(length)
 
-        def body(c, k):
-            state, carry, alive, first = c
-            action, carry = agent.act(params, layout.zero_failed(state.obs, mask), mask, carry, first, k,
-                                      deterministic)
+        def body(c, x):
+            state, carry, alive, first, at_onset, sums = c
+            k, t = x
+            since = t - onset
+            after = since >= 0
+            seen = jnp.where(after[:, None], mask, 1.0)  # present until the failure
+            failed = 1.0 - layout.expand(seen)
+            n_failed = jnp.maximum(failed.sum(-1), 1.0)
+            action, carry = agent.act(params, layout.zero_failed(state.obs, seen), seen, carry, first,
+                                      k, deterministic)
             sq = failed * (carry.filled - state.obs) ** 2
-            w = alive / jnp.maximum(alive.sum(), 1.0)
-            out = {"mse": jnp.sum(w * sq.sum(-1) / n_failed), "alive": alive.mean(),
-                   "nmse": jnp.sum(w * (sq / var).sum(-1) / n_failed)}
+            at_onset = jnp.where(t == onset, alive, at_onset)  # running when its sensors failed
+            counted = at_onset * after
+            slot = jax.nn.one_hot(jnp.where(after, since, -1), length)  # [E, T]; -1: no slot
+            running = alive * counted
+            sums = {"mse": sums["mse"] + (running * sq.sum(-1) / n_failed) @ slot,
+                    "nmse": sums["nmse"] + (running * (sq / var).sum(-1) / n_failed) @ slot,
+                    "running": sums["running"] + running @ slot,
+                    "episodes": sums["episodes"] + counted @ slot}
             nxt = step(state, action)
-            return (nxt, carry, alive * (1.0 - nxt.done), jnp.zeros_like(first)), out
+            return (nxt, carry, alive * (1.0 - nxt.done), jnp.zeros_like(first), at_onset, sums), None
 
         init = (state, agent.init_carry(params, num_episodes), jnp.ones(num_episodes),
-                jnp.ones(num_episodes, bool))
-        _, out = jax.lax.scan(body, init, jax.random.split(k_act, length))
-        return out
+                jnp.ones(num_episodes, bool), jnp.zeros(num_episodes),
+                {"mse": zeros, "nmse": zeros, "running": zeros, "episodes": zeros})
+        (_, _, _, _, _, sums), _ = jax.lax.scan(
+            body, init, (jax.random.split(k_act, length), jnp.arange(length)))
+        running = jnp.maximum(sums["running"], 1.0)
+        return {"mse": sums["mse"] / running, "nmse": sums["nmse"] / running,
+                "alive": sums["running"] / jnp.maximum(sums["episodes"], 1.0),
+                "episodes": sums["episodes"]}
 
     return curve
 

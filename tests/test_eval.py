@@ -275,6 +275,19 @@ def test_learned_imputation_cli_caches_the_imputer_and_refuses_a_mismatch(probe_
     assert f"imputer: loaded {cache}" in capsys.readouterr().err
     again = json.load(open(os.path.join(run, "eval_none_target_impute-mlp-h3.json")))
     assert again["returns"] == first["returns"]
+    # Figure 8's curve counts steps after the failure: all of the episode when the sensors fail
+    # at its start, the 15 steps left when they fail at step 5
+    steps = 20  # the probe's episodes, in agent steps
+    curve0 = first["imputation_curves"]["target"]
+    assert len(curve0["mse"]) == steps and curve0["episodes"] == [4.0] * steps
+    assert eval_cli.main(cli + ["--fail-at-step", "5", "--tag", "at5"]) == 0
+    curve5 = json.load(open(os.path.join(run, "eval_at5.json")))["imputation_curves"]["target"]
+    assert len(curve5["mse"]) == len(curve5["alive"]) == steps - 5 and curve5["episodes"] == [4.0] * (steps - 5)
+    assert curve5["mse"] != curve0["mse"][:steps - 5]
+    # under noisy sensors the mask says nothing failed: no curve, and a note says why
+    assert eval_cli.main(cli + ["--mode", "noisy", "--tag", "noisy"]) == 0
+    noisy = json.load(open(os.path.join(run, "eval_noisy.json")))
+    assert "imputation_curves" not in noisy and any("--mode noisy" in n for n in noisy["notes"])
     # another request must not be served from this cache
     with pytest.raises(SystemExit, match=r"episodes: asked 8, it has 16"):
         eval_cli.main(cli[:-5] + ["8"] + cli[-4:])

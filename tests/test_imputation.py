@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import envs
+from rme_jax import evaluation
 from rme_jax import imputation as imp
 from rme_jax.masks import failure_mask
 
@@ -174,3 +175,31 @@ def test_error_curve_is_per_step_and_zero_without_failure(probe_data):
     assert failed["mse"].shape == (20,) and np.all(np.asarray(failed["mse"]) > 0)
     np.testing.assert_array_equal(clean["mse"], 0.0)
     np.testing.assert_array_equal(failed["alive"], 1.0)
+    np.testing.assert_array_equal(failed["episodes"], 16.0)
+
+
+def test_error_curve_counts_steps_after_a_mid_episode_failure(probe_data):
+    env, data = probe_data
+    cfg = imp.ImputerConfig(history=3, hidden=(16, 16), learning_rates=(1e-3,), epochs=2, batch_size=64)
+    imputer = imp.Imputer(env.layout, cfg)
+    fit = imp.fit_imputer(imputer, data, jax.random.PRNGKey(4))
+    curve = jax.jit(imp.make_error_curve(env, imp.ImputingAgent(RandomAgent(), imputer), 16))
+    p = {"policy": None, "imputer": fit.params}
+    mask = jnp.asarray(failure_mask(env.layout, "position"))
+    key = jax.random.PRNGKey(0)
+    at0 = curve(p, mask, key, 0)
+    np.testing.assert_array_equal(at0["mse"], curve(p, mask, key)["mse"])  # 0 is the default
+    # failed at step 5 of 20: index s is 5 + s of the episode, and only 15 such steps exist
+    at5 = curve(p, mask, key, 5)
+    np.testing.assert_array_equal(at5["episodes"][:15], 16.0)
+    np.testing.assert_array_equal(at5["episodes"][15:], 0.0)
+    np.testing.assert_array_equal(at5["mse"][15:], 0.0)
+    assert np.all(np.asarray(at5["mse"][:15]) > 0)
+    # the first steps after the failure are not the episode's first steps: the imputer had seen
+    # the sensor for 5 steps, so its window differs from the failure-at-0 one
+    assert not np.allclose(at5["mse"][:15], at0["mse"][:15])
+    # random onsets: as the failure sweep draws them from the same key
+    onset = np.asarray(evaluation.fail_steps(jax.random.fold_in(key, 7), evaluation.RANDOM_FAIL_STEP, 16, 20))
+    rnd = curve(p, mask, key, evaluation.RANDOM_FAIL_STEP)
+    np.testing.assert_array_equal(rnd["episodes"], [(onset + s < 20).sum() for s in range(20)])
+    np.testing.assert_array_equal(rnd["alive"][rnd["episodes"] > 0], 1.0)
