@@ -520,7 +520,7 @@ def make_error_curve(env, agent: ImputingAgent, num_episodes: int,
     reset, step = jax.vmap(env.reset), jax.vmap(env.step)
 
     def curve(params, mask, key, t_fail=0):
-        k_reset, k_act = jax.random.split(key)  # the failure sweep's split: the same episodes
+        k_reset, k_act = jax.random.split(key)  # split as the failure sweep splits its key
         onset = fail_steps(jax.random.fold_in(key, 7), t_fail, num_episodes, length)
         state = reset(jax.random.split(k_reset, num_episodes))
         mask = jnp.broadcast_to(jnp.asarray(mask, jnp.float32), (num_episodes, layout.num_droppable))
