@@ -163,13 +163,19 @@ def test_imputing_agent_fills_only_failed_entries_and_hides_the_failure(probe_da
     np.testing.assert_array_equal(carry2.history, carry.history)
 
 
-def test_error_curve_is_per_step_and_zero_without_failure(probe_data):
+@pytest.fixture(scope="module")
+def error_curve(probe_data):
+    """(env, jitted curve of a random agent with a small fitted imputer over 16 episodes, params)."""
     env, data = probe_data
     cfg = imp.ImputerConfig(history=3, hidden=(16, 16), learning_rates=(1e-3,), epochs=2, batch_size=64)
     imputer = imp.Imputer(env.layout, cfg)
     fit = imp.fit_imputer(imputer, data, jax.random.PRNGKey(4))
     curve = jax.jit(imp.make_error_curve(env, imp.ImputingAgent(RandomAgent(), imputer), 16))
-    p = {"policy": None, "imputer": fit.params}
+    return env, curve, {"policy": None, "imputer": fit.params}
+
+
+def test_error_curve_is_per_step_and_zero_without_failure(error_curve):
+    env, curve, p = error_curve
     failed = curve(p, jnp.asarray(failure_mask(env.layout, "position")), jax.random.PRNGKey(0))
     clean = curve(p, jnp.ones(3), jax.random.PRNGKey(0))
     assert failed["mse"].shape == (20,) and np.all(np.asarray(failed["mse"]) > 0)
@@ -178,13 +184,8 @@ def test_error_curve_is_per_step_and_zero_without_failure(probe_data):
     np.testing.assert_array_equal(failed["episodes"], 16.0)
 
 
-def test_error_curve_counts_steps_after_a_mid_episode_failure(probe_data):
-    env, data = probe_data
-    cfg = imp.ImputerConfig(history=3, hidden=(16, 16), learning_rates=(1e-3,), epochs=2, batch_size=64)
-    imputer = imp.Imputer(env.layout, cfg)
-    fit = imp.fit_imputer(imputer, data, jax.random.PRNGKey(4))
-    curve = jax.jit(imp.make_error_curve(env, imp.ImputingAgent(RandomAgent(), imputer), 16))
-    p = {"policy": None, "imputer": fit.params}
+def test_error_curve_counts_steps_after_a_mid_episode_failure(error_curve):
+    env, curve, p = error_curve
     mask = jnp.asarray(failure_mask(env.layout, "position"))
     key = jax.random.PRNGKey(0)
     at0 = curve(p, mask, key, 0)
