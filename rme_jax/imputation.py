@@ -44,7 +44,7 @@ from rme_jax import config as config_lib
 from rme_jax import masks as masks_lib
 from rme_jax.config import field
 from rme_jax.encoder import MLP
-from rme_jax.evaluation import fail_steps
+from rme_jax.evaluation import corrupt, fail_steps
 from rme_jax.sensors import SensorLayout
 
 IMPUTER_ARCHS = ("mlp", "lstm")
@@ -532,11 +532,10 @@ def make_error_curve(env, agent: ImputingAgent, num_episodes: int,
             k, t = x
             since = t - onset
             after = since >= 0
-            seen = jnp.where(after[:, None], mask, 1.0)  # present until the failure
+            obs, seen = corrupt(state.obs, mask, after, layout)  # as the sweep: present until then
             failed = 1.0 - layout.expand(seen)
             n_failed = jnp.maximum(failed.sum(-1), 1.0)
-            action, carry = agent.act(params, layout.zero_failed(state.obs, seen), seen, carry, first,
-                                      k, deterministic)
+            action, carry = agent.act(params, obs, seen, carry, first, k, deterministic)
             sq = failed * (carry.filled - state.obs) ** 2
             at_onset = jnp.where(t == onset, alive, at_onset)  # running when its sensors failed
             counted = at_onset * after
