@@ -119,7 +119,12 @@ class Run:
         self.evaluate = jax.jit(evaluate)
         self.sweep = jax.jit(jax.vmap(evaluate, in_axes=(None, 0, None)))
         self.ckpt = Checkpointer(args.ckpt_dir) if args.ckpt_dir else None
-        self.record = dict(config=_jsonable(dataclasses.asdict(cfg)), args=vars(args), curve=[],
+        # The config's eval_envs/eval_every are train.py's (episodes, chunks); this script
+        # evaluates on its own schedule (args: --eval-envs episodes every --eval-every agent
+        # steps), so they are left out of the record rather than written with values unused.
+        cfg_record = {k: v for k, v in dataclasses.asdict(cfg).items()
+                      if k not in ("eval_envs", "eval_every")}
+        self.record = dict(config=_jsonable(cfg_record), args=vars(args), curve=[],
                            train_episodes=[], resumed_from=None)
         self.prior_wall, self.prior_train, self.train_s, self.eval_compile_s = 0.0, 0.0, 0.0, None
         key = jax.random.PRNGKey(args.seed)
