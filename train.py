@@ -32,6 +32,12 @@ from rme_jax import config as config_lib
 from rme_jax import driver, evaluation
 from rme_jax.runlog import new_run_dir
 
+# --checkpoint-minutes when not given, per algorithm: TD-MPC2's training state holds its replay
+# buffer (25 MB at the CPU preset's 120k transitions), and a save of it took 1.2 s on the 2-core
+# CPU against a 1.3 s chunk (benchmarks/checkpoint_cost.py; benchmarks/RESULTS.md, "What a
+# checkpoint costs"); a PPO state is small and is saved every chunk
+DEFAULT_CHECKPOINT_MINUTES = {"tdmpc2": 1.0}
+
 def _base_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                                 allow_abbrev=False, add_help=False)
@@ -52,6 +58,10 @@ def _base_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-step", type=int, default=None, help="with --init-from: its checkpoint step")
     p.add_argument("--no-dropout", action="store_true", help="disable modality dropout")
     p.add_argument("--checkpoint-every", type=int, default=1, help="checkpoint every N chunks")
+    p.add_argument("--checkpoint-minutes", type=float, default=None,
+                   help="... and no sooner than M minutes after the last save (the session's last "
+                        "chunk is always saved). Default: 1 for tdmpc2, whose state holds the "
+                        "replay buffer (a save can take as long as a chunk), 0 for ppo")
     p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an environment config field (repeatable); FIELD.SUB=VALUE "
                         "sets a field of a nested config, e.g. reward.weights=0.1,0.1,...")
@@ -222,6 +232,8 @@ def _setup(argv):
         raise SystemExit(f"unknown algorithm {base.algo!r}; valid: {', '.join(driver.ALGOS)}")
     algo_mod = driver.algo_module(base.algo)
     args = _full_parser(algo_mod).parse_args(argv)
+    if args.checkpoint_minutes is not None and not args.checkpoint_minutes >= 0:
+        raise SystemExit(f"--checkpoint-minutes must be >= 0, got {args.checkpoint_minutes}")
     for flag, value, least in (("--checkpoint-every", args.checkpoint_every, 1),
                                ("--num-seeds", args.num_seeds, 1), ("--devices", args.devices, 0)):
         if value < least:
@@ -247,6 +259,8 @@ def _setup(argv):
         _check_resume_flags(argv, args, spec)
         if _given(argv, "--checkpoint-every"):
             spec = dataclasses.replace(spec, checkpoint_every=args.checkpoint_every)
+        if args.checkpoint_minutes is not None:
+            spec = dataclasses.replace(spec, checkpoint_minutes=args.checkpoint_minutes)
         _check_stop_at_return(args, spec)
         _check_cpu_worlds(args, spec)
         run_dir = args.resume
@@ -256,6 +270,9 @@ def _setup(argv):
                               env_overrides=_parse_env_sets(args.env, args.env_set),
                               seed=args.seed, num_seeds=args.num_seeds,
                               checkpoint_every=args.checkpoint_every,
+                              checkpoint_minutes=(args.checkpoint_minutes
+                                                  if args.checkpoint_minutes is not None
+                                                  else DEFAULT_CHECKPOINT_MINUTES.get(args.algo, 0.0)),
                               init_from=_init_from(args))
         _check_stop_at_return(args, spec)
         _check_cpu_worlds(args, spec)

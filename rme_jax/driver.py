@@ -41,7 +41,8 @@ PORTABLE_DIR = "portable"
 # later degrades keeps its best one
 BEST_DIR = "best"
 # Fields that may change when a run is resumed (they do not change the network or the data).
-RESUMABLE_CHANGES = ("total_env_steps", "eval_every", "eval_envs", "checkpoint_every")
+RESUMABLE_CHANGES = ("total_env_steps", "eval_every", "eval_envs", "checkpoint_every",
+                     "checkpoint_minutes")
 
 
 def algo_module(name: str):
@@ -61,6 +62,12 @@ class RunSpec:
     seed: int = 0
     num_seeds: int = 1
     checkpoint_every: int = 1  # chunks
+    # ... and no sooner than this many minutes of wall clock after the session's last save (0:
+    # every checkpoint_every chunks). A session's last chunk is saved whatever these say (at the
+    # end, on --max-minutes, --max-chunks, SIGTERM or Ctrl-C), so only a killed process loses
+    # what it trained since the last save. TD-MPC2's state holds its replay (25 MB at the CPU
+    # preset's 120k transitions, 1.2 s a save on a 2-core CPU against a 1.3 s chunk)
+    checkpoint_minutes: float = 0.0
     # fine-tuning: {"run": abs path, "step": int or None}: a fresh run whose parameters and
     # normaliser start as that run's (e.g. Cassie's stage 2 from a stage-1 policy)
     init_from: dict | None = None
@@ -68,6 +75,7 @@ class RunSpec:
     def to_json(self) -> dict[str, Any]:
         return {"env": self.env, "algo": self.algo, "seed": self.seed,
                 "num_seeds": self.num_seeds, "checkpoint_every": self.checkpoint_every,
+                "checkpoint_minutes": self.checkpoint_minutes,
                 "init_from": self.init_from,
                 "env_overrides": {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
                                   for k, v in self.env_overrides.items()},
@@ -81,6 +89,7 @@ class RunSpec:
                    env_overrides=dict(data.get("env_overrides", {})), seed=int(data["seed"]),
                    num_seeds=int(data["num_seeds"]),
                    checkpoint_every=int(data.get("checkpoint_every", 1)),
+                   checkpoint_minutes=float(data.get("checkpoint_minutes", 0.0)),
                    init_from=data.get("init_from"))
 
 
@@ -210,8 +219,15 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
     write_json_atomic(os.path.join(run_dir, "config.json"), spec.to_json())
     elapsed = lambda: prior + time.time() - start  # noqa: E731
 
+    saved_at = [time.time()]  # wall clock of the session's last save (its start before any)
+
     def save(it, st):
         stores.save(it, st, agent_params(st), dict(meta_base, iteration=it, elapsed_s=elapsed()))
+        saved_at[0] = time.time()
+
+    def save_due() -> bool:
+        return (chunks_done % spec.checkpoint_every == 0
+                and time.time() - saved_at[0] >= 60.0 * spec.checkpoint_minutes)
 
     evaluator = (_Evaluator(env, trainer, spec, state, background=shardings is None)
                  if cfg.eval_envs else None)
@@ -286,7 +302,7 @@ def run(spec: RunSpec, run_dir: str, resume: bool = False, resume_step: int | No
                 eval_s, evaluated_at = rows[-1]["eval/seconds"], iteration
                 reached = stop_at_return is not None and rows[-1]["eval/return"] >= stop_at_return
             metrics_log.append(rows)
-            if last or chunks_done % spec.checkpoint_every == 0:
+            if last or save_due():
                 save(iteration, state)
             publish()
             _update_bar(bar, n * steps_per_it, metrics_log.rows)

@@ -102,6 +102,40 @@ def Checkpointed(run):
     return Checkpointer(os.path.join(run, "checkpoints")).steps()
 
 
+def test_checkpoint_minutes_spaces_saves_but_every_session_ends_saved(tmp_path):
+    """--checkpoint-minutes M: no save sooner than M minutes after the last one, except a
+    session's last chunk (finished, or stopped by --max-chunks), so a stop never loses a chunk."""
+    run = str(tmp_path / "run")
+    args = ["--env", "probe-reach", "--run-dir", run, "--steps", str(8 * 10 * 2 * 6)] + TINY_FLAGS
+    # 3 chunks in the first session, 2 of them run: only the chunk it stopped after is saved
+    assert train.main(args + ["--checkpoint-minutes", "60", "--max-chunks", "2"]) == 0
+    assert Checkpointed(run) == [4]
+    cfg = json.load(open(os.path.join(run, "config.json")))
+    assert cfg["checkpoint_minutes"] == 60.0 and cfg["checkpoint_every"] == 1
+    # resumed with 0 (every chunk) and more steps: chunks end at 6, 8 and 10, each saved
+    assert train.main(["--resume", run, "--quiet", "--checkpoint-minutes", "0",
+                       "--steps", str(8 * 10 * 2 * 10)]) == 0
+    assert Checkpointed(run) == [6, 8, 10]
+    assert json.load(open(os.path.join(run, "config.json")))["checkpoint_minutes"] == 0.0
+    # resumed with a long interval, to the end: only the finished run's last chunk is saved
+    assert train.main(["--resume", run, "--quiet", "--checkpoint-minutes", "60",
+                       "--steps", str(8 * 10 * 2 * 16)]) == 0
+    assert Checkpointed(run) == [8, 10, 16]
+    assert [r["iteration"] for r in Rows(run)] == list(range(1, 17))
+    # the default depends on the algorithm (TD-MPC2's state holds its replay); a spec written
+    # before the field existed reads as 0
+    spec_ppo = train._setup(["--env", "probe-reach", "--run-dir", str(tmp_path / "p")] + TINY_FLAGS)[0]
+    spec_td = train._setup(["--env", "probe-reach", "--algo", "tdmpc2", "--run-dir", str(tmp_path / "t"),
+                            "--quiet"])[0]
+    assert spec_ppo.checkpoint_minutes == 0.0 and spec_td.checkpoint_minutes == 1.0
+    old = {k: v for k, v in spec_ppo.to_json().items() if k != "checkpoint_minutes"}
+    assert driver.RunSpec.from_json(old).checkpoint_minutes == 0.0
+    for bad in ("-1", "nan"):
+        with pytest.raises(SystemExit, match="--checkpoint-minutes must be >= 0"):
+            train.main(args[:4] + ["--checkpoint-minutes", bad, "--run-dir", str(tmp_path / "v")])
+    assert not os.path.exists(tmp_path / "v")
+
+
 def test_cli_rejects_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit, match="unknown environment 'walker-fly'.*walker-walk"):
         train.main(["--env", "walker-fly"])
