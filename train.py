@@ -38,6 +38,7 @@ from rme_jax.runlog import new_run_dir
 # checkpoint costs"); a PPO state is small and is saved every chunk
 DEFAULT_CHECKPOINT_MINUTES = {"tdmpc2": 1.0}
 
+
 def _base_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                                 allow_abbrev=False, add_help=False)
