@@ -32,12 +32,6 @@ from rme_jax import config as config_lib
 from rme_jax import driver, evaluation
 from rme_jax.runlog import new_run_dir
 
-# --checkpoint-minutes when not given, per algorithm: TD-MPC2's training state holds its replay
-# buffer (25 MB at the CPU preset's 120k transitions), and a save of it took 1.2 s on the 2-core
-# CPU against a 1.3 s chunk (benchmarks/checkpoint_cost.py; benchmarks/RESULTS.md, "What a
-# checkpoint costs"); a PPO state is small and is saved every chunk
-DEFAULT_CHECKPOINT_MINUTES = {"tdmpc2": 1.0}
-
 
 def _base_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -273,7 +267,7 @@ def _setup(argv):
                               checkpoint_every=args.checkpoint_every,
                               checkpoint_minutes=(args.checkpoint_minutes
                                                   if args.checkpoint_minutes is not None
-                                                  else DEFAULT_CHECKPOINT_MINUTES.get(args.algo, 0.0)),
+                                                  else getattr(algo_mod, "CHECKPOINT_MINUTES", 0.0)),
                               init_from=_init_from(args))
         _check_stop_at_return(args, spec)
         _check_cpu_worlds(args, spec)

@@ -13,7 +13,9 @@ state, normaliser, env and rollout state, replay, RNG, counters) as one pytree;
 ``jax.vmap(trainer.train)(keys)`` trains several seeds in one program). Python only loops over
 chunks, for logs and checkpoints. A trainer may name ``transient_fields`` of its state (PPO:
 ``("rollout",)``, the env states): the driver then also keeps a small ``portable/`` export
-without them, and a resume that finds only that export rebuilds them from ``init``.
+without them, and a resume that finds only that export rebuilds them from ``init``. A module may
+set ``CHECKPOINT_MINUTES``, train.py's default for ``--checkpoint-minutes`` (0 when absent: a
+save after every chunk); TD-MPC2 sets 1, its state holding the replay.
 
 An :class:`Agent` acts for evaluation: ``act(params, obs, mask, carry, reset, key)`` maps a batch
 of raw observations and masks to actions, carrying recurrent or planner state; ``reset`` [B]

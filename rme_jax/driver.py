@@ -65,8 +65,7 @@ class RunSpec:
     # ... and no sooner than this many minutes of wall clock after the session's last save (0:
     # every checkpoint_every chunks). A session's last chunk is saved whatever these say (at the
     # end, on --max-minutes, --max-chunks, SIGTERM or Ctrl-C), so only a killed process loses
-    # what it trained since the last save. TD-MPC2's state holds its replay (25 MB at the CPU
-    # preset's 120k transitions, 1.2 s a save on a 2-core CPU against a 1.3 s chunk)
+    # what it trained since the last save
     checkpoint_minutes: float = 0.0
     # fine-tuning: {"run": abs path, "step": int or None}: a fresh run whose parameters and
     # normaliser start as that run's (e.g. Cassie's stage 2 from a stage-1 policy)

@@ -18,4 +18,9 @@ from rme_jax.tdmpc2.agent import Agent
 from rme_jax.tdmpc2.config import Config, preset
 from rme_jax.tdmpc2.train import Trainer, TrainState, make_train
 
+# train.py's default --checkpoint-minutes (rme_jax.algo): the training state holds the replay, a
+# save of which (25.5 MB at the CPU preset's 120k transitions) took as long as a chunk on the
+# 2-core CPU (benchmarks/RESULTS.md, "What a checkpoint costs")
+CHECKPOINT_MINUTES = 1.0
+
 __all__ = ["Agent", "Config", "Trainer", "TrainState", "make_train", "preset"]
