@@ -3,20 +3,44 @@ import os
 import re
 import shutil
 import subprocess
+import time
 
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run_session(tmp_path, *steps, **env):
+def _session_env(tmp_path, env):
     if shutil.which("bash") is None or shutil.which("tar") is None:
         pytest.skip("needs bash and tar")
+    return {**os.environ, "NO_INSTALL": "1", "OUT": str(tmp_path / "out"),
+            "STAGE": str(tmp_path / "stage"), "RUNS": str(tmp_path / "runs"), **env}
+
+
+def run_session(tmp_path, *steps, **env):
     out = subprocess.run(["bash", "benchmarks/device_session.sh", *steps], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120,
-                         env={**os.environ, "NO_INSTALL": "1", "OUT": str(tmp_path / "out"),
-                              "STAGE": str(tmp_path / "stage"), "RUNS": str(tmp_path / "runs"), **env})
+                         text=True, timeout=120, env=_session_env(tmp_path, env))
     return out.stdout
+
+
+def run_session_until(tmp_path, printed_line, then, *steps, **env):
+    """run_session, but ``then()`` is called once the call has printed ``printed_line`` (so a
+    test acts while the call is at that point, not after a guessed delay)."""
+    log = tmp_path / "session.out"
+    with open(log, "w") as sink:
+        proc = subprocess.Popen(["bash", "benchmarks/device_session.sh", *steps], cwd=ROOT,
+                                stdout=sink, stderr=subprocess.DEVNULL, text=True,
+                                env=_session_env(tmp_path, env))
+        try:
+            deadline = time.time() + 60
+            while printed_line not in log.read_text() and proc.poll() is None and time.time() < deadline:
+                time.sleep(0.05)
+            then()
+            proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    return log.read_text()
 
 
 def test_a_rest_limit_gets_what_is_left_of_the_call(tmp_path):
@@ -107,8 +131,9 @@ echo "trained to the end"; exit 7
     assert "./runs/ppo-x/metrics.jsonl" in names and "./ppo-x.log" in names, names
     assert os.path.isfile(tmp_path / "out" / "ppo-x-run.tgz")
     # the next call: the run holds a checkpoint now, yet it is neither resumed nor started again
-    release.touch()
-    printed = run_session(tmp_path, "ppo-x:60", **env)
+    # (released only once this call waits on it: released before, the stub could end first,
+    # seen once in CI on a loaded CPU on 2026-12-24)
+    printed = run_session_until(tmp_path, "waiting on the detached run", release.touch, "ppo-x:60", **env)
     assert "waiting on the detached run an earlier call started" in printed, printed
     assert "trained to the end" in printed and "ppo-x: detached run ended, rc 7" in printed
     assert "=== ppo-x rc=7" in printed
