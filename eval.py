@@ -11,6 +11,7 @@ Examples:
   python eval.py --run runs/<base> --fail each --impute learned --imputer-data runs/<rme>
   python eval.py --fail left_leg --video walker.mp4     # also render one episode
   python eval.py --run runs/<fine-tuned> --env-config default   # scored under the env's default reward
+  python eval.py --run runs/<cassie run> --stage 2 --no-commandability   # under stage-2 randomisation and pushes
 
 Writes eval_<tag>.json / .md / .png into the run directory (or --out-dir): per failure the mean
 and std of the return, the fall rate, the paper's min / max / mean over single failures, and on
@@ -89,6 +90,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="evaluate in the env as the run trained it ('run') or with the env's default "
                         "config ('default'; e.g. a policy fine-tuned under a reshaped reward, scored "
                         "under the default reward); file tag gets '-envdefault'")
+    p.add_argument("--stage", type=int, default=None, metavar="N",
+                   help="evaluate under Cassie's robustness stage N of the paper (1: dynamics "
+                        "randomisation, 2: that plus 30 N pushes), as the --env-set items it stands "
+                        "for (train.py --stage); --env-set items apply on top")
     p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an env config field on top of --env-config (repeatable; as "
                         "train.py's; a nested FIELD.SUB edits that config as --env-config has it, "
@@ -168,13 +173,17 @@ def _main(args, gl_note) -> int:
 
 
 def _env_overrides(args) -> dict | None:
-    """--env-config / --env-set -> the env overrides to evaluate under (None: the run's own)."""
-    if args.env_config == "run" and not args.env_set:
+    """--env-config / --stage / --env-set -> the env overrides to evaluate under (None: the run's
+    own). --stage N is expanded here into the --env-set items it stands for (args.env_set), so
+    that the result's title and file tag ('-envset') name them as if they had been given."""
+    if args.env_config == "run" and not args.env_set and args.stage is None:
         return None
     from rme_jax import driver
     from rme_jax.runlog import latest_run_dir
 
     spec = driver.load_spec(args.run or latest_run_dir())
+    if args.stage is not None:
+        args.env_set = envs_lib.stage_env_sets(spec.env, args.stage) + args.env_set
     base = {} if args.env_config == "default" else driver._env_overrides(spec.env, spec.env_overrides)
     return {**base, **envs_lib.parse_env_sets(spec.env, args.env_set, base)}
 

@@ -9,6 +9,7 @@ Examples:
   python train.py --num-seeds 4 --steps 20000000     # four seeds in one program
   python train.py --resume runs/walker-walk-ppo-rme-20261212-101500
   python train.py --env-set episode_length=500 --lr 3e-4 --encoder.d-model 256
+  python train.py --env cassie --stage 1 --init-from runs/<cassie run>   # the paper's stage 1 (2: + pushes)
 
 Every field of the algorithm's config has a flag (see --help with --algo); --preset picks the
 per-environment defaults those flags edit ('auto' picks a small config on a CPU-only machine).
@@ -60,6 +61,10 @@ def _base_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an environment config field (repeatable); FIELD.SUB=VALUE "
                         "sets a field of a nested config, e.g. reward.weights=0.1,0.1,...")
+    p.add_argument("--stage", type=int, default=None, metavar="N",
+                   help="Cassie's robustness stage of the paper: 0 nominal, 1 dynamics randomisation "
+                        "(--env-set randomize=true), 2 that plus 30 N pushes (and push_force=30); "
+                        "--env-set items given as well apply on top")
     p.add_argument("--max-chunks", type=int, default=None, help="stop after N chunks (resumable)")
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop after this much wall-clock time, at a chunk boundary (resumable)")
@@ -227,6 +232,14 @@ def _setup(argv):
         raise SystemExit(f"unknown algorithm {base.algo!r}; valid: {', '.join(driver.ALGOS)}")
     algo_mod = driver.algo_module(base.algo)
     args = _full_parser(algo_mod).parse_args(argv)
+    if args.stage is not None:  # as the --env-set items it stands for, before the given ones
+        if args.resume:
+            raise SystemExit("--stage sets a new run's env (fine-tune one stage from another with "
+                             "--init-from); a resumed run keeps the env of its config.json")
+        try:
+            args.env_set = envs_lib.stage_env_sets(args.env, args.stage) + args.env_set
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
     if args.checkpoint_minutes is not None and not args.checkpoint_minutes >= 0:
         raise SystemExit(f"--checkpoint-minutes must be >= 0, got {args.checkpoint_minutes}")
     for flag, value, least in (("--checkpoint-every", args.checkpoint_every, 1),

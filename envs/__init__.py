@@ -121,6 +121,24 @@ def physics_presets(name: str) -> dict:
     return named_configs(name, "physics")
 
 
+def stage_env_sets(name: str, stage: int) -> list[str]:
+    """``--stage N`` of train.py / eval.py as the ``--env-set`` items it stands for: the paper's
+    robustness stages of Cassie (0 nominal, 1 dynamics randomisation, 2 that plus pushes;
+    ``envs.cassie.stage_overrides``). Every field that some stage sets is given, at its default
+    where stage N leaves it, so that ``--stage 0`` evaluates a stage-2 run under nominal
+    dynamics. Raises ValueError for an env without stages or an unknown stage."""
+    _entry(name)
+    if name != "cassie":
+        raise ValueError(f"--stage N is Cassie's (the paper's robustness stages); {name!r} has no "
+                         f"stages: use --env-set FIELD=VALUE")
+    from envs.cassie import stage_overrides
+
+    chosen, default = stage_overrides(stage), default_config(name)
+    fields = sorted({k for n in (0, 1, 2) for k in stage_overrides(n)})
+    fmt = lambda v: str(v).lower() if isinstance(v, bool) else str(v)  # noqa: E731
+    return [f"{k}={fmt(chosen.get(k, getattr(default, k)))}" for k in fields]
+
+
 def named_configs(name: str, field: str) -> dict:
     """Named values of a nested config field of a registered environment (``--env-set
     FIELD=NAME``): the walkers' solver settings (``physics``), Cassie's rewards (``reward``)."""

@@ -30,7 +30,8 @@ tracking, orientation and smoothness; every term in [0, 1], weights summing to 1
 Episodes: 400 policy steps (10 s); early termination when the pelvis is below ``min_height`` or
 tilts more than ``max_tilt_deg``.
 
-Robustness (the paper's two stages, from config fields; ``stage_overrides(stage)`` gives them):
+Robustness (the paper's two stages, from config fields; ``stage_overrides(stage)`` gives them,
+``train.py --stage N`` / ``eval.py --stage N`` select them):
   stage 1 ``randomize=True``: per-episode link masses (and inertias, same factor), joint damping,
   foot-floor friction and encoder biases. Design: :func:`sample_dynamics` draws the factors from
   the reset key and they live in ``state.info``; every step rebuilds the episode's model with

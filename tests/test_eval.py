@@ -218,9 +218,31 @@ def test_env_config_refuses_an_env_whose_observation_the_policy_cannot_read():
         fe.load_run(kept, env_overrides={"commands": ("vx", "vy", "yaw_rate")})
 
 
+
+def test_stage_evaluates_a_cassie_run_under_a_robustness_stage_of_the_paper(tmp_path):
+    """--stage N: the --env-set items of Cassie's stage N on top of the run's own env, every stage
+    field given (so --stage 0 is nominal dynamics for a run trained under stage 2)."""
+    run = str(tmp_path / "stage2")
+    os.makedirs(run)
+    cfg = json.load(open("benchmarks/policies/ppo-cassie-turn/config.json"))
+    cfg["env_overrides"] = {**cfg["env_overrides"], "randomize": True, "push_force": 30.0}
+    json.dump(cfg, open(os.path.join(run, "config.json"), "w"))
+    over = lambda *flags: eval_cli._env_overrides(eval_cli._parser().parse_args(["--run", run, *flags]))  # noqa: E731
+    assert over() is None  # the run's own
+    for flags, randomize, push in ((("--stage", "0"), False, 0.0), (("--stage", "1"), True, 0.0),
+                                   (("--stage", "2"), True, 30.0),
+                                   (("--stage", "2", "--env-set", "push_force=5"), True, 5.0)):
+        got = over(*flags)
+        assert (got["randomize"], got["push_force"]) == (randomize, push), flags
+        assert got["reward"] == envs.named_configs("cassie", "reward")["turning"]  # the run's reward kept
+    with pytest.raises(ValueError, match="unknown Cassie stage 3; valid: 0, 1, 2"):
+        over("--stage", "3")
+
 def test_bad_flags_and_paths_say_what_is_wrong(probe_run, tmp_path):
     with pytest.raises(SystemExit, match="is not a run directory"):
         eval_cli.main(["--run", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit, match="--stage N is Cassie's .*'probe-reach' has no stages"):
+        eval_cli.main(["--run", probe_run, "--stage", "1", "--episodes", "2"])
     with pytest.raises(SystemExit, match="--fail-at-step must be >= 0 or 'random', got '-1'"):
         eval_cli.main(["--run", probe_run, "--fail-at-step", "-1"])
     with pytest.raises(SystemExit, match="policy seed 3 out of range: the run trained 1"):

@@ -182,6 +182,25 @@ def test_cli_rejects_bad_input(tmp_path, capsys):
     assert before == {f: os.path.getmtime(os.path.join(run, f)) for f in before}
 
 
+def test_stage_selects_a_robustness_stage_of_the_paper_for_a_new_cassie_run(tmp_path):
+    """--stage N = the --env-set items of Cassie's stage N (stored in config.json as any
+    --env-set), --env-set on top; refused for an env without stages, an unknown stage and a
+    resumed run (which keeps its env)."""
+    setup = lambda name, *flags: train._setup(["--env", "cassie", "--preset", "cpu", "--run-dir",  # noqa: E731
+                                                str(tmp_path / name), *flags])[0]
+    assert setup("s0").env_overrides == {}
+    assert setup("n0", "--stage", "0").env_overrides == {"randomize": False, "push_force": 0.0}
+    assert setup("s1", "--stage", "1").env_overrides == {"randomize": True, "push_force": 0.0}
+    assert setup("s2", "--stage", "2").env_overrides == {"randomize": True, "push_force": 30.0}
+    assert setup("s2b", "--stage", "2", "--env-set", "push_force=10").env_overrides["push_force"] == 10.0
+    with pytest.raises(SystemExit, match="unknown Cassie stage 3; valid: 0, 1, 2"):
+        setup("s3", "--stage", "3")
+    with pytest.raises(SystemExit, match="--stage N is Cassie's .*'walker-walk' has no stages"):
+        train._setup(["--env", "walker-walk", "--stage", "1", "--run-dir", str(tmp_path / "w")])
+    with pytest.raises(SystemExit, match="--stage sets a new run's env .*--init-from"):
+        train._setup(["--resume", str(tmp_path / "s2"), "--stage", "1"])
+
+
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the limit is a CPU one")
 def test_a_cpu_cassie_batch_that_can_deadlock_is_refused_before_anything_is_written(tmp_path):
     # more than 48 vmapped Cassie worlds can hang XLA:CPU silently (docs/cassie.md, section 5)
