@@ -131,10 +131,10 @@ def stage_env_sets(name: str, stage: int) -> list[str]:
     if name != "cassie":
         raise ValueError(f"--stage N is Cassie's (the paper's robustness stages); {name!r} has no "
                          f"stages: use --env-set FIELD=VALUE")
-    from envs.cassie import stage_overrides
+    from envs.cassie import STAGES, stage_overrides
 
     chosen, default = stage_overrides(stage), default_config(name)
-    fields = sorted({k for n in (0, 1, 2) for k in stage_overrides(n)})
+    fields = sorted({k for over in STAGES.values() for k in over})
     fmt = lambda v: str(v).lower() if isinstance(v, bool) else str(v)  # noqa: E731
     return [f"{k}={fmt(chosen.get(k, getattr(default, k)))}" for k in fields]
 

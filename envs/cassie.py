@@ -241,12 +241,15 @@ class CassieConfig(EnvConfig):
     push_duration: float = 0.2
 
 
+# config overrides of the paper's training stages (0: nominal, 1: randomised, 2: + pushes)
+STAGES = {0: {}, 1: dict(randomize=True), 2: dict(randomize=True, push_force=30.0)}
+
+
 def stage_overrides(stage: int) -> dict:
-    """Config overrides of the paper's training stages (0: nominal, 1: randomised, 2: + pushes)."""
-    stages = {0: {}, 1: dict(randomize=True), 2: dict(randomize=True, push_force=30.0)}
-    if stage not in stages:
-        raise ValueError(f"unknown Cassie stage {stage}; valid: 0, 1, 2")
-    return stages[stage]
+    """Config overrides of the paper's training stage ``stage`` (:data:`STAGES`)."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown Cassie stage {stage}; valid: {', '.join(map(str, STAGES))}")
+    return dict(STAGES[stage])
 
 
 # --- dynamics randomisation (pure functions) --------------------------------------------------
