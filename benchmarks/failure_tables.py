@@ -89,7 +89,10 @@ def check_entry(entry: dict) -> None:
             try:
                 driver.load_spec(entry[key])  # the loader's own check of a run directory
             except FileNotFoundError as e:
-                raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {key} {e}") from None
+                # "A H=50=RUN" splits at its first '=': the label's '=' took part of it as the run
+                hint = (" (the entry splits at its first '=': a label may not contain '=')"
+                        if key == "run" and "=" in entry[key] else "")
+                raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {key} {e}{hint}") from None
     best_dir = os.path.join(entry["run"], driver.BEST_DIR)
     if entry["best"] and not (os.path.isdir(best_dir) and os.listdir(best_dir)):
         raise SystemExit(f"entry {entry['label'] or entry['run']!r}: {entry['run']!r} has no best "

@@ -465,6 +465,11 @@ def test_failure_tables_script_on_a_tiny_run(probe_run, tmp_path):
         failure_tables.main(["--out", out, "--entry", f"B={probe_run},best=1"])
     with pytest.raises(fe.CheckpointError, match="no best export"):  # the loader's own check
         fe.load_run(probe_run, best=True)
+    with pytest.raises(SystemExit, match="a label may not contain '='"):  # "H=50" in a label
+        failure_tables.main(["--out", out, "--entry", f"Imputed H=50={probe_run}"])
+    with pytest.raises(SystemExit) as plain:  # a missing run without '=': no such hint
+        failure_tables.main(["--out", out, "--entry", f"B={tmp_path}/nothing"])
+    assert "not a run directory" in str(plain.value) and "label" not in str(plain.value)
 
 
 
