@@ -46,9 +46,12 @@ if [ -n "${JAX_CACHE:-}" ]; then
   # before it (driver._compile_chunk)
   export RME_PROGRAM_DIR=$FINAL/programs
 fi
-copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training checkpoints
+copy_run() {  # copy_run NAME RUN_DIR: the run without its (large) training checkpoints and
+  # portable export, which come back in $FINAL/NAME-run.tgz (resumable_run): with them, three
+  # walker runs of one call made results.tgz too large to return (2026-12-25), logs included
   [ -d "$2" ] || return
-  mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints --exclude='./set_aside/*/checkpoints' .) | tar xf - -C "$OUT/runs/$1"
+  mkdir -p "$OUT/runs/$1" && (cd "$2" && tar cf - --exclude=./checkpoints --exclude='./set_aside/*/checkpoints' \
+    --exclude=./portable --exclude='./set_aside/*/portable' .) | tar xf - -C "$OUT/runs/$1"
 }
 resumable_run() {  # resumable_run NAME RUN_DIR: $FINAL/NAME-run.tgz, the run without its
   # checkpoints but with its portable export (PPO: the state minus env states), plus the latest

@@ -186,5 +186,10 @@ PATH=${{PATH#*:}} exec cp "$@"
     assert {"ppo-x/portable/2/a", "ppo-x/portable/2/b", "ppo-x/agent/1/b", "ppo-x/checkpoints/1/b",
             "ppo-x/metrics.jsonl"} <= names, sorted(names)
     assert not any(n.startswith("ppo-x/portable/1") for n in names), sorted(names)
+    # results.tgz holds the run without the stores that ppo-x-run.tgz returns
+    with tarfile.open(tmp_path / "out" / "results.tgz") as t:
+        small = set(t.getnames())
+    assert "./runs/ppo-x/agent/1/b" in small and "./runs/ppo-x/metrics.jsonl" in small, sorted(small)
+    assert not any("/portable" in n or "/checkpoints" in n for n in small), sorted(small)
     # the run itself is untouched by the copy
     assert sorted(os.listdir(tmp_path / "runs" / "ppo-x" / "portable")) == ["1", "2"]
