@@ -116,6 +116,11 @@ saved_state() { latest_ckpt "$1"; latest_step "$1/portable"; }
 # compile and one final evaluation, not one per call (a resume compiled for 82-86 s on an H100
 # on 2026-12-22). Its output goes to $RUNS/STEP.log (returned as STEP.log), its exit status to
 # $RUNS/STEP.rc once it ends; a step whose detached run has ended starts nothing again.
+# Several runs can share the GPU this way: start each with a short limit, then name them again
+# to wait on them, e.g. `ppo-a:2 ppo-b:2 ppo-a:rest ppo-b:20`, with
+# XLA_PYTHON_CLIENT_PREALLOCATE=false so that no process takes most of the GPU's memory up front
+# (2026-12-25: three 60M walker runs, 1.5 GB each, ended about 10 minutes after their start on
+# one H100, each compiling while the others trained).
 detach_known() {  # a detached run of STEP has ended or is still running
   [ -f "$RUNS/$1.rc" ] || { [ -f "$RUNS/$1.pid" ] && kill -0 "$(cat "$RUNS/$1.pid")" 2>/dev/null; }
 }
