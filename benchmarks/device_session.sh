@@ -22,6 +22,13 @@ trap 'pack; ls -la "$OUT"' EXIT
 if [ -z "${NO_INSTALL:-}" ]; then
   if compgen -G ".whl/*.whl" > /dev/null; then
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+    # the carried wheels may be slimmed (benchmarks/slim_wheels.py): fail here, in seconds, if what
+    # a run imports is missing, rather than in each step
+    if ! err=$(PYTHONPATH=/tmp/site:$PWD python3 -c "import mujoco, mujoco.mjx, brax, envs, rme_jax" 2>&1); then
+      echo "$err" | tail -n 5 >&2
+      echo "the carried packages do not import (slimmed wheels: mv .whl-full/*.whl .whl/ and carry again)" >&2
+      exit 1
+    fi
   elif [ -d /tmp/site/jax ] && [ -d /tmp/site/mujoco ]; then
     echo "no .whl carried: using the packages an earlier call installed in /tmp/site"
   else
