@@ -37,10 +37,10 @@ def dropped(name: str, prefixes: tuple[str, ...]) -> bool:
     return any(name.startswith(p) for p in prefixes)
 
 
-def slim_wheel(src: str, dst: str, prefixes: tuple[str, ...]) -> tuple[int, int]:
-    """Write ``src`` to ``dst`` without the members under ``prefixes``; returns (files left out,
-    compressed bytes left out). RECORD lines of left-out files are dropped."""
-    n_out = bytes_out = 0
+def slim_wheel(src: str, dst: str, prefixes: tuple[str, ...]) -> int:
+    """Write ``src`` to ``dst`` without the members under ``prefixes``; returns how many files were
+    left out. RECORD lines of left-out files are dropped."""
+    n_out = 0
     with zipfile.ZipFile(src) as zin:
         records = [i for i in zin.infolist() if i.filename.endswith(".dist-info/RECORD")]
         if len(records) != 1:
@@ -49,7 +49,6 @@ def slim_wheel(src: str, dst: str, prefixes: tuple[str, ...]) -> tuple[int, int]
             for info in zin.infolist():
                 if dropped(info.filename, prefixes):
                     n_out += 1
-                    bytes_out += info.compress_size
                     continue
                 data = zin.read(info)
                 if info is records[0]:
@@ -57,7 +56,7 @@ def slim_wheel(src: str, dst: str, prefixes: tuple[str, ...]) -> tuple[int, int]
                     kept = [ln for ln in lines if not dropped(ln.split(",", 1)[0], prefixes)]
                     data = "".join(kept).encode("utf-8")
                 zout.writestr(info, data, compress_type=zipfile.ZIP_DEFLATED)
-    return n_out, bytes_out
+    return n_out
 
 
 def check_wheel(path: str, prefixes: tuple[str, ...]) -> None:
@@ -103,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             fd, tmp = tempfile.mkstemp(suffix=".whl", dir=args.dir)
             os.close(fd)
             try:
-                n_out, _ = slim_wheel(src, tmp, prefixes)
+                n_out = slim_wheel(src, tmp, prefixes)
                 check_wheel(tmp, prefixes)
                 shutil.copymode(src, tmp)  # mkstemp made it owner-only
                 shutil.move(src, kept_full)  # the original first, so it is never lost
